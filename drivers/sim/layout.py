@@ -1,0 +1,166 @@
+"""Random layouts of the simulated world and what the sim knows about them (ground truth).
+
+Ground truth stays here, in the sim: the controller only ever sees frames. Tests and benchmarks use
+:func:`visible_parts` to score detections against what a camera could really have seen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from drivers.sim.render import TOP_FACE, Render
+from drivers.sim.scene import Box, Chessboard, Scene, material_color
+from vision.camera import project
+from vision.poses import invert, pose_from_xyzrpy, transform_points, wrap_axis_angle_deg
+
+
+def _footprint(x: float, y: float, yaw_deg: float, length: float, width: float, grow: float = 0.0):
+    return ((float(x), float(y)), (float(length + 2 * grow), float(width + 2 * grow)), float(yaw_deg))
+
+
+def _overlaps(a, b) -> bool:
+    kind, _ = cv2.rotatedRectangleIntersection(a, b)
+    return kind != cv2.INTERSECT_NONE
+
+
+def random_pickup_scene(
+    materials: Mapping[str, tuple[float, float, float]],
+    n_parts: int,
+    seed: int,
+    area: tuple[float, float, float, float] = (-520.0, -290.0, 520.0, 290.0),
+    stack_probability: float = 0.25,
+    gap_mm: float = 20.0,
+    table_z: float = 0.0,
+    chessboard: Chessboard | None = None,
+) -> Scene:
+    """Parts laid out at random on the pickup table, some stacked on others.
+
+    ``materials`` maps a name to ``(length, width, thickness)`` mm. Parts on the table keep ``gap_mm``
+    from each other; a stacked part lies within its support's top face, turned by up to 15 degrees.
+    The layout is the same for the same seed.
+    """
+    rng = np.random.default_rng(seed)
+    names = sorted(materials)
+    x0, y0, x1, y1 = area
+    boxes: list[Box] = []
+    floor: list[tuple] = []  # footprints of parts on the table
+    tops: list[int] = []  # indices of parts with nothing on them yet
+    for i in range(n_parts):
+        name = names[int(rng.integers(len(names)))]
+        length, width, thick = materials[name]
+        placed = False
+        if tops and rng.random() < stack_probability:
+            for _ in range(10):
+                k = tops[int(rng.integers(len(tops)))]
+                sup = boxes[k]
+                if sup.size[0] < length - 1 or sup.size[1] < width - 1:
+                    continue
+                yaw_sup = np.degrees(np.arctan2(sup.T_base_box[1, 0], sup.T_base_box[0, 0]))
+                yaw = yaw_sup + rng.uniform(-15, 15)
+                # keep the corners inside the support's top face (with 5 mm to spare)
+                local = rng.uniform(-1, 1, 2) * [
+                    max(0.0, (sup.size[0] - length) / 2 - 5),
+                    max(0.0, (sup.size[1] - width) / 2 - 5),
+                ]
+                c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
+                T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw])
+                corners = transform_points(
+                    T, np.array([[sx * length / 2, sy * width / 2, 0] for sx in (-1, 1) for sy in (-1, 1)])
+                )
+                to_sup = transform_points(invert(sup.T_base_box), corners)
+                if np.all(np.abs(to_sup[:, 0]) <= sup.size[0] / 2) and np.all(np.abs(to_sup[:, 1]) <= sup.size[1] / 2):
+                    boxes.append(Box((length, width, thick), T, _tint(name, rng), name, f"part{i}"))
+                    tops.remove(k)
+                    tops.append(len(boxes) - 1)
+                    placed = True
+                    break
+        if placed:
+            continue
+        for _ in range(200):
+            yaw = rng.uniform(-90, 90)
+            half = 0.5 * np.hypot(length, width)
+            x = rng.uniform(x0 + half, x1 - half)
+            y = rng.uniform(y0 + half, y1 - half)
+            fp = _footprint(x, y, yaw, length, width, gap_mm / 2)
+            if any(_overlaps(fp, other) for other in floor):
+                continue
+            if chessboard is not None and _overlaps(fp, _board_footprint(chessboard, gap_mm / 2)):
+                continue
+            floor.append(fp)
+            boxes.append(
+                Box(
+                    (length, width, thick),
+                    pose_from_xyzrpy([x, y, table_z, 0, 0, yaw]),
+                    _tint(name, rng),
+                    name,
+                    f"part{i}",
+                )
+            )
+            tops.append(len(boxes) - 1)
+            break
+    return Scene(boxes=boxes, chessboard=chessboard, table_z=table_z, materials=dict(materials))
+
+
+def _board_footprint(board: Chessboard, grow: float):
+    T, half = board.plate_box()
+    yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+    return _footprint(T[0, 3], T[1, 3], yaw, 2 * half[0], 2 * half[1], grow)
+
+
+def _tint(name: str, rng: np.random.Generator) -> tuple[int, int, int]:
+    """The material's colour with the batch-to-batch variation real boards have (+-6 %)."""
+    c = np.asarray(material_color(name), float) * rng.uniform(0.94, 1.06)
+    return tuple(int(v) for v in np.clip(np.rint(c), 0, 255))  # type: ignore[return-value]
+
+
+@dataclass
+class PartTruth:
+    """What the sim knows about one part in one view."""
+
+    index: int
+    material: str | None
+    center: np.ndarray  # top-face centre, base frame
+    yaw_deg: float  # long axis, (-90, 90]
+    visible_fraction: float  # share of its top face the camera sees (0..1)
+    corners_in_view: bool  # all four top corners at least `margin_px` inside the image
+
+    @property
+    def fully_visible(self) -> bool:
+        """Whole top face seen: nothing on it or in front of it, no corner at the image border."""
+        return self.corners_in_view and self.visible_fraction >= 0.995
+
+
+def visible_parts(scene: Scene, render: Render, samples: int = 24, margin_px: float = 5.0) -> list[PartTruth]:
+    """Ground truth of every part for one rendered view, with how much of its top face is seen."""
+    frame = render.frame
+    h, w = render.object_id.shape
+    T_cam_base = invert(frame.T_base_cam)
+    out = []
+    for i, box in enumerate(scene.boxes):
+        L, W, H = box.size
+        gx, gy = np.meshgrid(np.linspace(-0.49, 0.49, samples) * L, np.linspace(-0.49, 0.49, max(4, samples // 2)) * W)
+        local = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, H)], axis=1)
+        uv, z = project(transform_points(T_cam_base @ box.T_base_box, local), frame.K)
+        ui = np.rint(uv[:, 0])
+        vi = np.rint(uv[:, 1])
+        inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        seen = np.zeros(len(local), bool)
+        ii = np.flatnonzero(inside)
+        seen[ii] = (render.object_id[vi[ii].astype(int), ui[ii].astype(int)] == i) & (
+            render.face[vi[ii].astype(int), ui[ii].astype(int)] == TOP_FACE
+        )
+        cuv, cz = project(transform_points(T_cam_base, box.top_corners()), frame.K)
+        in_view = bool(
+            np.all(cz > 0)
+            and np.all(cuv[:, 0] >= margin_px)
+            and np.all(cuv[:, 0] <= w - 1 - margin_px)
+            and np.all(cuv[:, 1] >= margin_px)
+            and np.all(cuv[:, 1] <= h - 1 - margin_px)
+        )
+        yaw = float(wrap_axis_angle_deg(np.degrees(np.arctan2(box.T_base_box[1, 0], box.T_base_box[0, 0]))))
+        out.append(PartTruth(i, box.material, box.top_center(), yaw, float(seen.mean()), in_view))
+    return out

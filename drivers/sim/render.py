@@ -1,0 +1,354 @@
+"""A ray-casting renderer of what an eye-in-hand D435 sees: depth aligned to colour, and colour.
+
+Every pixel's ray is cast from the camera centre against the table plane and each box (slab test in
+the box's own frame, only for the pixels inside the box's projected bounding rectangle). Colour is a
+Lambertian shade of each surface's albedo (the chessboard's printed squares are a texture on the
+plate's top face), supersampled 4x4 at silhouette and face edges and over the chessboard, so edges
+fall at their true sub-pixel places as on a real sensor.
+
+The depth noise model (:class:`DepthNoise`) follows the D435's stereo geometry:
+
+- Gaussian depth noise with standard deviation ``0.08 * z**2 / (430 px * 50 mm)`` (0.75 mm at
+  450 mm, 3.7 mm at 1 m);
+- the stereo shadow: background pixels that the right imager cannot see, because a nearer surface
+  hides them, get no depth (a band on the left of every raised object, as wide as the disparity
+  step ``f * B * (1/z_near - 1/z_far)``);
+- a band one pixel wide along every depth discontinuity where pixels are dropped or "fly" to a
+  depth between the two sides;
+- about 1 % random dropouts; depth quantised to the depth unit (1 mm).
+
+Colour is blurred by the lens (Gaussian, 0.7 px) and gets Gaussian noise per channel.
+Every random draw comes from one seeded generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from drivers.sim.scene import Scene
+from vision.camera import D435_BASELINE_MM, D435_COLOR_1280x720, intrinsics, project, rays_for_pixels
+from vision.frame import Frame
+from vision.poses import invert, transform_points
+
+TABLE_ID = -1
+NO_HIT = -2
+#: Face codes: 0 -x, 1 +x, 2 -y, 3 +y, 4 -z, 5 +z (box frame); the table is 5.
+TOP_FACE = 5
+
+_LIGHT = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
+_AMBIENT, _DIFFUSE = 0.35, 0.65
+_BOARD_BLACK = np.array([22.0, 22.0, 24.0])
+_BOARD_WHITE = np.array([236.0, 236.0, 232.0])
+_BOARD_SIDE = np.array([200.0, 200.0, 200.0])
+
+
+def default_intrinsics() -> tuple[np.ndarray, int, int]:
+    """The D435 colour camera at 1280x720: ``(K, width, height)``."""
+    c = D435_COLOR_1280x720
+    return intrinsics(c["fx"], c["fy"], c["cx"], c["cy"]), int(c["width"]), int(c["height"])
+
+
+@dataclass
+class DepthNoise:
+    """Parameters of the D435-like depth noise; ``DepthNoise.none()`` renders ideal depth."""
+
+    sigma_coeff: float = 0.08 / (430.0 * 50.0)  # sigma_mm = sigma_coeff * z_mm**2
+    baseline_mm: float = D435_BASELINE_MM
+    stereo_shadow: bool = True
+    edge_drop_probability: float = 0.5
+    flying_pixel_probability: float = 0.15
+    discontinuity_mm: float = 5.0
+    dropout_fraction: float = 0.01
+    depth_unit_mm: float = 1.0
+    min_depth_mm: float = 200.0
+    max_depth_mm: float = 4000.0
+    color_sigma: float = 3.0
+    optical_blur_px: float = 0.7
+
+    @classmethod
+    def none(cls) -> DepthNoise:
+        return cls(
+            sigma_coeff=0.0,
+            stereo_shadow=False,
+            edge_drop_probability=0.0,
+            flying_pixel_probability=0.0,
+            dropout_fraction=0.0,
+            depth_unit_mm=0.0,
+            color_sigma=0.0,
+            optical_blur_px=0.0,
+        )
+
+    def sigma_mm(self, z_mm: np.ndarray | float) -> np.ndarray | float:
+        """Depth noise standard deviation at depth ``z_mm``."""
+        return self.sigma_coeff * np.square(z_mm)
+
+
+@dataclass
+class Render:
+    """A rendered view: the frame plus what only the sim knows (which object each pixel sees)."""
+
+    frame: Frame
+    object_id: np.ndarray  # int16 (H, W): box index, TABLE_ID, or NO_HIT; the chessboard is len(boxes)
+    face: np.ndarray  # int8 (H, W): face code of the surface seen
+    clean_depth_mm: np.ndarray  # float32 (H, W): noise-free depth
+
+
+class _Solid:
+    """An oriented box for ray casting: centre pose, half extents, and how to colour its faces."""
+
+    def __init__(self, T_base_center: np.ndarray, half: np.ndarray, color, board=None) -> None:
+        self.T = T_base_center
+        self.T_inv = invert(T_base_center)
+        self.half = np.asarray(half, dtype=float)
+        self.color = np.asarray(color, dtype=float)
+        self.board = board  # (Chessboard, T_center_board) for the printed plate
+
+    def corners(self) -> np.ndarray:
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        return transform_points(self.T, signs * self.half)
+
+    def albedo(self, local: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """Albedo (N, 3) of hits at box-frame points ``local`` (N, 3) on faces ``face`` (N,)."""
+        if self.board is None:
+            return np.broadcast_to(self.color, (len(face), 3))
+        board, T_board_center = self.board
+        out = np.broadcast_to(_BOARD_SIDE, (len(face), 3)).copy()
+        top = face == TOP_FACE
+        if np.any(top):
+            p = transform_points(T_board_center, local[top])
+            s = board.square_mm
+            cols, rows = board.pattern
+            inside = (p[:, 0] >= -s) & (p[:, 0] < cols * s) & (p[:, 1] >= -s) & (p[:, 1] < rows * s)
+            i = np.floor(p[:, 0] / s).astype(int) + 1
+            j = np.floor(p[:, 1] / s).astype(int) + 1
+            black = inside & ((i + j) % 2 == 0)
+            out[top] = np.where(black[:, None], _BOARD_BLACK, _BOARD_WHITE)
+        return out
+
+
+class Renderer:
+    """Renders a :class:`Scene` from any camera pose and intrinsics."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.solids = [_Solid(b.T_base_center, b.half_extents, b.color) for b in scene.boxes]
+        self.board_id: int | None = None
+        if scene.chessboard is not None:
+            T_center, half = scene.chessboard.plate_box()
+            T_board_center = invert(scene.chessboard.T_base_board) @ T_center
+            self.board_id = len(self.solids)
+            self.solids.append(_Solid(T_center, half, _BOARD_SIDE, board=(scene.chessboard, T_board_center)))
+
+    # -- ray casting ---------------------------------------------------------------------------
+    def _cast(self, uv: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray, want_color: bool = True):
+        """Cast rays through pixel positions ``uv`` (N, 2).
+
+        Returns ``(t, obj, face, rgb)``: depth along the camera z axis (inf for no hit), object id,
+        face code, and the shaded colour (N, 3) float (None unless ``want_color``).
+        """
+        n = len(uv)
+        R = T_base_cam[:3, :3]
+        C = T_base_cam[:3, 3]
+        D = rays_for_pixels(K, uv) @ R.T  # base-frame directions, scaled so t is camera-frame z
+        t = np.full(n, np.inf)
+        obj = np.full(n, NO_HIT, dtype=np.int16)
+        face = np.zeros(n, dtype=np.int8)
+        rgb = np.zeros((n, 3)) if want_color else None
+
+        # table plane z = table_z, seen from above only
+        dz = D[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = (self.scene.table_z - C[2]) / dz
+        hit = (dz < 0) & (tt > 0) if C[2] > self.scene.table_z else np.zeros(n, bool)
+        t[hit] = tt[hit]
+        obj[hit] = TABLE_ID
+        face[hit] = TOP_FACE
+        if want_color:
+            rgb[hit] = np.asarray(self.scene.table_color, float) * (_AMBIENT + _DIFFUSE * _LIGHT[2])
+
+        T_cam_base = invert(T_base_cam)
+        for k, solid in enumerate(self.solids):
+            corners_cam = transform_points(T_cam_base, solid.corners())
+            if np.all(corners_cam[:, 2] > 1.0):
+                cuv, _ = project(corners_cam, K)
+                u0, v0 = cuv.min(axis=0) - 1.0
+                u1, v1 = cuv.max(axis=0) + 1.0
+                sel = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
+            elif np.all(corners_cam[:, 2] <= 0):
+                continue
+            else:
+                sel = np.arange(n)
+            if sel.size == 0:
+                continue
+            Rinv = solid.T_inv[:3, :3]
+            o = Rinv @ C + solid.T_inv[:3, 3]  # camera centre in the box frame
+            d = D[sel] @ Rinv.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv_d = 1.0 / d
+                t1 = (-solid.half - o) * inv_d
+                t2 = (solid.half - o) * inv_d
+            tmin_axes = np.minimum(t1, t2)
+            tmax_axes = np.maximum(t1, t2)
+            # rays parallel to a slab: inside it -> (-inf, inf), outside -> empty
+            parallel = d == 0
+            if np.any(parallel):
+                inside = np.abs(o)[None, :] <= solid.half[None, :]
+                tmin_axes = np.where(parallel, np.where(inside, -np.inf, np.inf), tmin_axes)
+                tmax_axes = np.where(parallel, np.where(inside, np.inf, -np.inf), tmax_axes)
+            axis = np.argmax(tmin_axes, axis=1)
+            tmin = np.take_along_axis(tmin_axes, axis[:, None], axis=1)[:, 0]
+            tmax = np.min(tmax_axes, axis=1)
+            ok = (tmin <= tmax) & (tmin > 1e-6) & (tmin < t[sel])
+            if not np.any(ok):
+                continue
+            idx = sel[ok]
+            a = axis[ok]
+            dk = d[ok]
+            entering_sign = -np.sign(np.take_along_axis(dk, a[:, None], axis=1)[:, 0])  # face normal sign
+            fc = (2 * a + (entering_sign > 0)).astype(np.int8)
+            t[idx] = tmin[ok]
+            obj[idx] = k
+            face[idx] = fc
+            if want_color:
+                normal_local = np.zeros((idx.size, 3))
+                normal_local[np.arange(idx.size), a] = entering_sign
+                normal_base = normal_local @ solid.T[:3, :3].T
+                local = o + dk * tmin[ok][:, None]
+                shade = _AMBIENT + _DIFFUSE * np.clip(normal_base @ _LIGHT, 0.0, None)
+                rgb[idx] = solid.albedo(local, fc) * shade[:, None]
+        return t, obj, face, rgb
+
+    # -- images ---------------------------------------------------------------------------------
+    def render(
+        self,
+        T_base_cam: np.ndarray,
+        K: np.ndarray | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        noise: DepthNoise | None = None,
+        seed: int = 0,
+        timestamp: float = 0.0,
+        supersample: int = 4,
+    ) -> Render:
+        """Render depth and colour from a camera at ``T_base_cam`` (4x4, mm).
+
+        ``K``, ``width``, ``height`` default to the D435 colour camera at 1280x720; ``noise``
+        defaults to :class:`DepthNoise` (pass ``DepthNoise.none()`` for ideal images).
+        """
+        if K is None:
+            K0, w0, h0 = default_intrinsics()
+            K, width, height = K0, width or w0, height or h0
+        if width is None or height is None:
+            raise ValueError("width and height are needed with explicit intrinsics")
+        noise = DepthNoise() if noise is None else noise
+        T_base_cam = np.asarray(T_base_cam, dtype=float)
+        rng = np.random.default_rng(seed)
+
+        vv, uu = np.mgrid[0:height, 0:width]
+        uv = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(float)
+        t, obj, face, rgb = self._cast(uv, K, T_base_cam)
+        t = t.reshape(height, width)
+        obj = obj.reshape(height, width)
+        face = face.reshape(height, width)
+        rgb = rgb.reshape(height, width, 3)
+
+        if supersample > 1:
+            self._antialias(rgb, obj, face, K, T_base_cam, supersample)
+
+        clean = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+        depth = self._noisy_depth(clean, K, noise, rng)
+        if noise.optical_blur_px > 0:
+            rgb = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), noise.optical_blur_px)
+        if noise.color_sigma > 0:
+            rgb = rgb + rng.normal(0.0, noise.color_sigma, rgb.shape).astype(np.float32)
+        color = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+        frame = Frame(depth_mm=depth, color=color, K=K, T_base_cam=T_base_cam, timestamp=timestamp)
+        return Render(frame=frame, object_id=obj, face=face, clean_depth_mm=clean)
+
+    def _antialias(self, rgb, obj, face, K, T_base_cam, s: int) -> None:
+        """Replace the colour of edge pixels (and chessboard pixels) by the mean of s x s samples."""
+        key = obj.astype(np.int32) * 8 + face
+        edge = np.zeros(key.shape, bool)
+        dh = key[:, 1:] != key[:, :-1]
+        dv = key[1:, :] != key[:-1, :]
+        edge[:, 1:] |= dh
+        edge[:, :-1] |= dh
+        edge[1:, :] |= dv
+        edge[:-1, :] |= dv
+        if self.board_id is not None:
+            edge |= obj == self.board_id
+        vs, us = np.nonzero(edge)
+        if us.size == 0:
+            return
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        ox, oy = np.meshgrid(offs, offs)
+        sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (s*s, 2)
+        uv = (np.stack([us, vs], axis=1)[:, None, :] + sub[None, :, :]).reshape(-1, 2).astype(float)
+        _, o2, _, c2 = self._cast(uv, K, T_base_cam)
+        c2[o2 == NO_HIT] = 0.0
+        rgb[vs, us] = c2.reshape(us.size, s * s, 3).mean(axis=1)
+
+    @staticmethod
+    def _noisy_depth(clean: np.ndarray, K: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+        depth = clean.astype(np.float64)
+        valid = (depth >= noise.min_depth_mm) & (depth <= noise.max_depth_mm)
+        depth[~valid] = 0.0
+        h, w = depth.shape
+
+        invalid = ~valid
+        if noise.stereo_shadow and noise.baseline_mm > 0:
+            # A pixel is hidden from the right imager when a nearer pixel to its right maps further
+            # left in the right image: s(u) = u - f B / z, hidden if min_{u' > u} s(u') < s(u) - 0.5.
+            u = np.arange(w, dtype=np.float64)[None, :]
+            with np.errstate(divide="ignore"):
+                s = np.where(valid, u - K[0, 0] * noise.baseline_mm / np.where(valid, depth, 1.0), np.inf)
+            suffix_min = np.minimum.accumulate(s[:, ::-1], axis=1)[:, ::-1]
+            right_min = np.full_like(s, np.inf)
+            right_min[:, :-1] = suffix_min[:, 1:]
+            invalid |= valid & (right_min < s - 0.5)
+
+        # discontinuity band: both sides of every depth step larger than discontinuity_mm
+        band = np.zeros((h, w), bool)
+        other = np.zeros((h, w))
+        for axis in (0, 1):
+            a = depth.swapaxes(0, 1) if axis == 0 else depth
+            step = np.abs(np.diff(a, axis=1)) > noise.discontinuity_mm
+            bl = np.zeros(a.shape, bool)
+            bl[:, :-1] |= step
+            bl[:, 1:] |= step
+            nb = np.zeros(a.shape)
+            nb[:, :-1] = np.where(step, a[:, 1:], 0.0)
+            nb[:, 1:] = np.where(step & (nb[:, 1:] == 0), a[:, :-1], nb[:, 1:])
+            if axis == 0:
+                bl, nb = bl.swapaxes(0, 1), nb.swapaxes(0, 1)
+            other = np.where(bl & (other == 0), nb, other)
+            band |= bl
+        band &= valid
+        if noise.sigma_coeff > 0:
+            depth = depth + rng.normal(0.0, 1.0, depth.shape) * noise.sigma_mm(depth)
+        r = rng.random((h, w))
+        if noise.flying_pixel_probability > 0:
+            fly = band & (r < noise.flying_pixel_probability) & (other > 0)
+            wgt = rng.random((h, w))
+            depth = np.where(fly, wgt * depth + (1 - wgt) * other, depth)
+        if noise.edge_drop_probability > 0:
+            drop = (
+                band
+                & (r >= noise.flying_pixel_probability)
+                & (r < noise.flying_pixel_probability + noise.edge_drop_probability)
+            )
+            invalid |= drop
+        if noise.dropout_fraction > 0:
+            invalid |= rng.random((h, w)) < noise.dropout_fraction
+        if noise.depth_unit_mm > 0:
+            depth = np.rint(depth / noise.depth_unit_mm) * noise.depth_unit_mm
+        depth[invalid | (depth <= 0)] = 0.0
+        return depth.astype(np.float32)
+
+
+def render_frame(scene: Scene, T_base_cam: np.ndarray, seed: int = 0, noise: DepthNoise | None = None, **kw) -> Frame:
+    """Convenience: render and return only the :class:`~vision.frame.Frame`."""
+    return Renderer(scene).render(T_base_cam, noise=noise, seed=seed, **kw).frame
