@@ -288,7 +288,7 @@ class _Detector:
         refined = 0
         for k in range(4):
             a, b = corners_full[k], corners_full[(k + 1) % 4]
-            uv, ok = self._edge_points(a, b, corners_full.mean(axis=0))
+            uv, ok = self._edge_points(a, b, corners_full.mean(axis=0), layer_z)
             if ok:
                 refined += 1
             edges.append(uv)
@@ -352,11 +352,12 @@ class _Detector:
         )
 
     # -- sub-pixel edges --------------------------------------------------------------------------
-    def _edge_points(self, a: np.ndarray, b: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _edge_points(self, a: np.ndarray, b: np.ndarray, inside: np.ndarray, layer_z: float) -> tuple[np.ndarray, bool]:
         """Sub-pixel colour-edge points along the coarse edge a -> b (full-resolution pixels).
 
         Returns the points (M, 2) and whether they come from the colour edge (True) or, when the
-        colour shows no clear step there, from the depth outline itself (False).
+        colour shows no clear step there (a part on a part of the same colour), from the full-
+        resolution depth step (False).
         """
         d = b - a
         length = float(np.hypot(*d))
@@ -397,7 +398,26 @@ class _Detector:
         if strong.sum() >= max(5, n_samples // 3):
             pts = base[strong] + s_edge[strong, None] * normal[None, :]
             return pts, True
-        return base, False
+        return self._depth_edge_points(grid, offs, base, normal, layer_z), False
+
+    def _depth_edge_points(self, grid, offs, base, normal, layer_z: float) -> np.ndarray:
+        """Edge points from where the full-resolution height leaves the layer, along each profile."""
+        ui = np.clip(np.rint(grid[..., 0]).astype(int), 0, self.W - 1)
+        vi = np.clip(np.rint(grid[..., 1]).astype(int), 0, self.H - 1)
+        d = self.f.depth_mm[vi, ui].astype(np.float64)
+        r = self.T[2]
+        x = (ui - self.K[0, 2]) / self.K[0, 0]
+        y = (vi - self.K[1, 2]) / self.K[1, 1]
+        z = d * (r[0] * x + r[1] * y + r[2]) + r[3]
+        at = (d > 0) & (np.abs(z - layer_z) < self.tol)
+        # the run of layer-height samples from the inside end of each profile
+        run = np.cumprod(at | (offs[None, :] < 0), axis=1).astype(bool) & at
+        has = run.any(axis=1)
+        last = np.where(has, run.shape[1] - 1 - np.argmax(run[:, ::-1], axis=1), 0)
+        # the pixel boundary lies half a pixel beyond the centre of the last pixel at layer height
+        s_edge = offs[last] + 0.5
+        pts = base + s_edge[:, None] * normal[None, :]
+        return pts[has] if has.sum() >= 3 else base
 
     # -- checks ------------------------------------------------------------------------------------
     def _check(self, corners_px: np.ndarray, layer_z: float, depth_top: float) -> str | None:
@@ -492,9 +512,9 @@ def _estimate_table_z(z: np.ndarray) -> float:
     mass = np.array([hist[max(0, k - 6) : k + 7].sum() for k in peaks])
     big = peaks[mass >= 0.10 * z.size]
     k = int(big[0]) if big.size else int(peaks[np.argmax(mass)])
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    sel = slice(max(0, k - 3), k + 4)
-    return float(np.average(centres[sel], weights=hist[sel] + 1e-9))
+    peak = 0.5 * (edges[k] + edges[k + 1])
+    near = z[np.abs(z - peak) < 5.0]
+    return float(np.median(near)) if near.size else float(peak)
 
 
 def _quadrilateral(contour: np.ndarray) -> np.ndarray | None:

@@ -54,30 +54,18 @@ def random_pickup_scene(
         length, width, thick = materials[name]
         placed = False
         if tops and rng.random() < stack_probability:
-            for _ in range(10):
-                k = tops[int(rng.integers(len(tops)))]
-                sup = boxes[k]
-                if sup.size[0] < length - 1 or sup.size[1] < width - 1:
-                    continue
-                yaw_sup = np.degrees(np.arctan2(sup.T_base_box[1, 0], sup.T_base_box[0, 0]))
-                yaw = yaw_sup + rng.uniform(-15, 15)
-                # keep the corners inside the support's top face (with 5 mm to spare)
-                local = rng.uniform(-1, 1, 2) * [
-                    max(0.0, (sup.size[0] - length) / 2 - 5),
-                    max(0.0, (sup.size[1] - width) / 2 - 5),
-                ]
-                c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
-                T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw])
-                corners = transform_points(
-                    T, np.array([[sx * length / 2, sy * width / 2, 0] for sx in (-1, 1) for sy in (-1, 1)])
-                )
-                to_sup = transform_points(invert(sup.T_base_box), corners)
-                if np.all(np.abs(to_sup[:, 0]) <= sup.size[0] / 2) and np.all(np.abs(to_sup[:, 1]) <= sup.size[1] / 2):
-                    boxes.append(Box((length, width, thick), T, _tint(name, rng), name, f"part{i}"))
-                    tops.remove(k)
-                    tops.append(len(boxes) - 1)
-                    placed = True
-                    break
+            # on top of a part with nothing on it yet: turned by up to 8 degrees, its centre within
+            # the middle of the support (so it rests stably), overhanging it where it is larger
+            k = tops[int(rng.integers(len(tops)))]
+            sup = boxes[k]
+            yaw_sup = np.degrees(np.arctan2(sup.T_base_box[1, 0], sup.T_base_box[0, 0]))
+            local = rng.uniform(-1, 1, 2) * [0.2 * sup.size[0], 0.2 * sup.size[1]]
+            c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
+            T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw_sup + rng.uniform(-8, 8)])
+            boxes.append(Box((length, width, thick), T, _tint(name, rng), name, f"part{i}"))
+            tops.remove(k)
+            tops.append(len(boxes) - 1)
+            placed = True
         if placed:
             continue
         for _ in range(200):
@@ -142,7 +130,13 @@ def visible_parts(scene: Scene, render: Render, samples: int = 24, margin_px: fl
     out = []
     for i, box in enumerate(scene.boxes):
         L, W, H = box.size
-        gx, gy = np.meshgrid(np.linspace(-0.49, 0.49, samples) * L, np.linspace(-0.49, 0.49, max(4, samples // 2)) * W)
+        # sample the top face up to 2 pixels from its edges (a pixel there may show the neighbour)
+        depth = max(float(transform_points(T_cam_base, box.top_center())[2]), 1.0)
+        inset = 2.0 * depth / frame.K[0, 0]
+        gx, gy = np.meshgrid(
+            np.linspace(-L / 2 + inset, L / 2 - inset, samples),
+            np.linspace(-W / 2 + inset, W / 2 - inset, max(4, samples // 2)),
+        )
         local = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, H)], axis=1)
         uv, z = project(transform_points(T_cam_base @ box.T_base_box, local), frame.K)
         ui = np.rint(uv[:, 0])

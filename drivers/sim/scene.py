@@ -11,7 +11,8 @@ Scene files are YAML::
     chessboard:                                    # optional
       pattern: [9, 6]                              # inner corners along x, along y
       square_mm: 25
-      pose: [300, -300, 0, 0, 0, 0]                # pose of the first inner corner (see Chessboard)
+      thickness_mm: 4                              # the plate; its top face is the printed face
+      pose: [300, -300, 4, 0, 0, 0]                # pose of the first inner corner, on the printed face
 
 A box's ``pose`` is the pose of the centre of its bottom face in the base frame, x along its length,
 y along its width, z up through its thickness (so a box lying on the table has z = table.z). The
@@ -80,6 +81,7 @@ class Chessboard:
     y along the ``pattern[1]`` rows, z out of the printed face. The square diagonally before the first
     inner corner (at board x, y = -square/2) is black. The printed squares span
     ``[-s, pattern[0] * s] x [-s, pattern[1] * s]``, with a white margin around them on the plate.
+    The plate lies below the printed face: a board lying on the table has z = table z + thickness.
     """
 
     pattern: tuple[int, int]

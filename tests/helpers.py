@@ -1,0 +1,28 @@
+"""Shared test helpers: simulated scenes and views (the sim is the fake, never a mock)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.sim.scene import Box, Scene
+from vision.materials import Material
+from vision.poses import pose_from_xyzrpy
+
+CLADDING = {"cladding_long": (300.0, 100.0, 20.0), "cladding_short": (200.0, 100.0, 20.0)}
+
+
+def cladding_materials() -> list[Material]:
+    return [Material(name, *size, 8.0) for name, size in CLADDING.items()]
+
+
+def box(material: str, x: float, y: float, yaw: float, z: float = 0.0, color=(196, 160, 112)) -> Box:
+    return Box(CLADDING[material], pose_from_xyzrpy([x, y, z, 0, 0, yaw]), color, material)
+
+
+def looking_down(x: float = 0.0, y: float = 0.0, height: float = 1000.0, yaw: float = 0.0) -> np.ndarray:
+    """Camera pose straight above (x, y) at `height` mm, image x axis along base `yaw` degrees."""
+    return pose_from_xyzrpy([x, y, height, 180, 0, 0]) @ pose_from_xyzrpy([0, 0, 0, 0, 0, -yaw])
+
+
+def scene_of(*boxes: Box, table_z: float = 0.0) -> Scene:
+    return Scene(boxes=list(boxes), table_z=table_z, materials=dict(CLADDING))
