@@ -116,6 +116,79 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from cell.run import live_line, run_recipe
+
+    live = None if args.json else live_line()
+    result = run_recipe(
+        args.recipe,
+        sim=args.sim,
+        seed=args.seed,
+        faults=args.fault,
+        runs_root=args.runs,
+        frames=args.frames,
+        live=live,
+    )
+    return _report(result, args.json)
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from cell.run import live_line, resume_run
+
+    result = resume_run(args.run_dir, live=None if args.json else live_line())
+    return _report(result, args.json)
+
+
+def _report(result, as_json: bool) -> int:
+    s = result.summary
+    if as_json:
+        print(json.dumps(s))
+    else:
+        t = s["sim_truth"]
+        print(file=sys.stderr)
+        print(
+            f"{s['state']}: placed {s['placed']} of {s['planned']}, {s['retries']} retries, "
+            f"{s['sim_seconds']:.0f} s simulated in {s['wall_seconds']:.0f} s"
+        )
+        if t["placement_error_mm"]["mean"] is not None:
+            print(
+                f"sim truth: placement error mean {t['placement_error_mm']['mean']:.2f} mm "
+                f"max {t['placement_error_mm']['max']:.2f} mm, yaw mean {t['yaw_error_deg']['mean']:.3f} deg; "
+                f"missing {len(t['missing'])}, double {len(t['double_placed'])}"
+            )
+        for reason in s["faults"]:
+            print(f"fault: {reason}")
+        print(f"run folder: {s['run_dir']}")
+    return 0 if result.state == "Done" else 1
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from recipes.loader import load_recipe
+
+    loaded = load_recipe(args.recipe)
+    n = sum(len(t.targets or []) for t in loaded.recipe.tasks)
+    rows = sum(1 for t in loaded.recipe.tasks if t.fill_rows)
+    print(
+        f"{args.recipe}: ok ({len(loaded.recipe.tasks)} tasks, {n} fixed targets, {rows} row fills; "
+        f"cell {loaded.profile.name})"
+    )
+    return 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from recipes.schema import CellProfile, Recipe
+
+    print(json.dumps({"recipe": Recipe.model_json_schema(), "cell_profile": CellProfile.model_json_schema()}, indent=1))
+    return 0
+
+
+def _cmd_machine(args: argparse.Namespace) -> int:
+    from cell.machine import mermaid
+
+    print(mermaid())
+    return 0
+
+
 # -- parser ----------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cell", description="Closed-loop robot cell controller.")
@@ -146,6 +219,42 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--overlay", help="write the colour image with the detections drawn on it (PNG)")
     d.add_argument("--table-z", type=float, help="height of the table top in the base frame, mm (default: estimated)")
     d.set_defaults(func=_cmd_detect)
+
+    r = sub.add_parser("run", help="run a recipe (--sim: a dry run against the simulated cell)")
+    r.add_argument("recipe", help="recipe YAML file")
+    r.add_argument("--sim", action="store_true", help="run against the simulated cell")
+    r.add_argument("--seed", type=int, default=0, help="seed of the simulated world and noise")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON (last line on stdout)")
+    r.add_argument(
+        "--fault",
+        action="append",
+        metavar="NAME[=VALUE][@N]",
+        help="inject a fault into the sim: missed_detection, no_grip, drop_part, robot_disconnect",
+    )
+    r.add_argument("--runs", default="runs", help="folder for run folders (default runs/)")
+    r.add_argument(
+        "--frames",
+        choices=["all", "decisions", "none"],
+        default="decisions",
+        help="captured frames to keep as .npz: all, those a decision was taken on (default), none; "
+        "overlays are always kept",
+    )
+    r.set_defaults(func=_cmd_run)
+
+    rs = sub.add_parser("resume", help="continue a run that stopped in Fault from its checkpoint")
+    rs.add_argument("run_dir", help="the run folder")
+    rs.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rs.set_defaults(func=_cmd_resume)
+
+    v = sub.add_parser("validate", help="check a recipe and its cell profile; exit 0 or 2")
+    v.add_argument("recipe")
+    v.set_defaults(func=_cmd_validate)
+
+    sc = sub.add_parser("schema", help="print the JSON Schema of recipes and cell profiles")
+    sc.set_defaults(func=_cmd_schema)
+
+    m = sub.add_parser("machine", help="print the state diagram (Mermaid)")
+    m.set_defaults(func=_cmd_machine)
     return p
 
 

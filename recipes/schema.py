@@ -1,13 +1,13 @@
-"""The pydantic schema of what people write: the materials block (later: recipes and cell profiles).
+"""The pydantic schema of what people write: materials blocks, cell profiles and recipes.
 
 Lengths in mm. Every model forbids unknown keys, so a misspelt field is an error, not a silent default.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, field_validator, model_validator
 
 from vision.materials import Material
 
@@ -52,3 +52,212 @@ class MaterialsBlock(BaseModel):
 
     def to_materials(self) -> list[Material]:
         return [spec.to_material(name) for name, spec in self.materials.items()]
+
+
+# ------------------------------------------------------------------------------------------------
+# Cell profiles
+# ------------------------------------------------------------------------------------------------
+Pose6 = Annotated[
+    tuple[float, float, float, float, float, float],
+    Field(description="A pose [x, y, z, roll, pitch, yaw]: mm and degrees, fixed-axis XYZ, in the base frame"),
+]
+Vec3 = Annotated[tuple[float, float, float], Field(description="[x, y, z] in mm")]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RobotSpec(_Strict):
+    """Which robot drives the cell and how to reach it."""
+
+    kind: Literal["sim", "abb", "ur"] = Field(description="sim (the simulated cell), abb (RAPID server) or ur (RTDE)")
+    address: str | None = Field(None, description="host or host:port of the controller (abb, ur)")
+
+
+class ToolSpec(_Strict):
+    """A tool the robot can carry."""
+
+    name: MaterialName = Field(description="Name tasks use to ask for this tool")
+    kind: Literal["vacuum", "extruder"] = Field(description="vacuum gripper or filament extruder")
+    tcp: Pose6 = Field(description="The tool centre point relative to the robot flange (T_flange_tcp), mm/deg")
+    vacuum_output: int | None = Field(None, ge=0, description="Digital output that switches the vacuum on")
+    vacuum_input: int | None = Field(None, ge=0, description="Digital input that is on while vacuum holds a part")
+    cups_mm: list[tuple[float, float]] = Field(
+        default_factory=lambda: [(0.0, 0.0)],
+        description="Suction cup centres in the TCP's x-y plane, mm (the TCP is on the cups' contact plane)",
+    )
+    safe_vacuum: Literal["hold", "release"] = Field(
+        "hold", description="What Fault does with the vacuum: hold (keep a part from dropping) or release"
+    )
+    rack_pose: Pose6 | None = Field(None, description="Flange pose where this tool is parked in the tool rack")
+
+
+class CameraSpec(_Strict):
+    """The eye-in-hand camera."""
+
+    kind: Literal["sim", "realsense"] = Field(description="sim (rendered by the simulated cell) or realsense")
+    serial: str | None = Field(None, description="Camera serial number (realsense; also checked against calibration)")
+    tool: str = Field(description="The tool whose TCP T_tcp_cam is given for")
+    T_tcp_cam: Pose6 | None = Field(None, description="Nominal camera pose in that tool's TCP frame, mm/deg")
+    calibration: str | None = Field(
+        None,
+        description="Calibration file (JSON from calibration) to use instead of T_tcp_cam; relative to the profile",
+    )
+
+    @model_validator(mode="after")
+    def _mounting(self) -> CameraSpec:
+        if self.T_tcp_cam is None and self.calibration is None:
+            raise ValueError("give the mounting as T_tcp_cam or a calibration file")
+        return self
+
+
+class ChessboardSpec(_Strict):
+    """The calibration chessboard and where it lies."""
+
+    pattern: tuple[PositiveInt, PositiveInt] = Field(description="Inner corners along a row, and rows")
+    square_mm: PositiveFloat = Field(description="Side of a square, mm")
+    pose: Pose6 = Field(description="Pose of the first inner corner on the printed face, in the base frame")
+
+
+class ZoneSpec(_Strict):
+    """A pickup zone: a table area where parts are laid out, and where the camera looks for them."""
+
+    name: MaterialName = Field(description="Name tasks use to pick from this zone")
+    area: tuple[float, float, float, float] = Field(description="[x_min, y_min, x_max, y_max] in mm, base frame")
+    z: float = Field(description="Height of the table top, mm")
+    overview: list[Pose6] = Field(
+        min_length=1,
+        description="Camera poses T_base_cam for overview captures (about 1000 mm above the zone, looking "
+        "down: roll 180), tried in order; the TCP pose follows from the camera mounting of the tool in use",
+    )
+
+
+class AssemblySpec(_Strict):
+    """The assembly table."""
+
+    area: tuple[float, float, float, float] = Field(description="[x_min, y_min, x_max, y_max] in mm, base frame")
+    z: float = Field(description="Height of the assembly table top, mm")
+
+
+class PosesSpec(_Strict):
+    """Named TCP poses of the cell."""
+
+    home: Pose6 = Field(description="Home TCP pose (over the pickup zone, tool pointing down)")
+    calibration: Pose6 = Field(description="Camera pose T_base_cam from which the camera sees the whole chessboard")
+
+
+class WorkspaceSpec(_Strict):
+    """Box in the base frame the TCP must stay in; every motion target is checked against it."""
+
+    min: Vec3 = Field(description="Lower corner [x, y, z], mm")
+    max: Vec3 = Field(description="Upper corner [x, y, z], mm")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorkspaceSpec:
+        if any(a >= b for a, b in zip(self.min, self.max, strict=True)):
+            raise ValueError("min must be below max on every axis")
+        return self
+
+
+class SpeedSpec(_Strict):
+    """Speed limits, mm/s."""
+
+    travel_mm_s: PositiveFloat = Field(250.0, description="Free moves")
+    approach_mm_s: PositiveFloat = Field(25.0, description="Last approach before a pick or a place")
+    max_mm_s: PositiveFloat = Field(500.0, description="No motion is ever commanded faster than this")
+
+
+class CellProfile(_Strict):
+    """A cell: robot, tools, camera, calibration target, zones, poses and limits."""
+
+    name: str = Field(description="Name of the cell")
+    robot: RobotSpec
+    tools: list[ToolSpec] = Field(min_length=1, description="The tools of the cell")
+    camera: CameraSpec
+    chessboard: ChessboardSpec
+    pickup_zones: list[ZoneSpec] = Field(min_length=1, description="Where parts are picked from")
+    assembly: AssemblySpec
+    poses: PosesSpec
+    workspace: WorkspaceSpec
+    speeds: SpeedSpec = Field(default_factory=SpeedSpec, description="Speed limits")
+    calibration_max_rms_mm: PositiveFloat = Field(1.0, description="A calibration with a larger residual is refused")
+
+    @model_validator(mode="after")
+    def _references(self) -> CellProfile:
+        names = [t.name for t in self.tools]
+        if len(set(names)) != len(names):
+            raise ValueError(f"tool names must be unique, got {names}")
+        if self.camera.tool not in names:
+            raise ValueError(f"camera.tool {self.camera.tool!r} is not one of the tools {names}")
+        zones = [z.name for z in self.pickup_zones]
+        if len(set(zones)) != len(zones):
+            raise ValueError(f"pickup zone names must be unique, got {zones}")
+        return self
+
+    def tool(self, name: str) -> ToolSpec:
+        return next(t for t in self.tools if t.name == name)
+
+    def zone(self, name: str) -> ZoneSpec:
+        return next(z for z in self.pickup_zones if z.name == name)
+
+
+# ------------------------------------------------------------------------------------------------
+# Recipes
+# ------------------------------------------------------------------------------------------------
+class FillRows(_Strict):
+    """Rows of modules of mixed sizes, placed end to end with a gap (the paper's cladding rows)."""
+
+    origin: Pose6 = Field(
+        description="Start corner of the first row on the surface the modules rest on: x along the rows, "
+        "y across them (rows follow at +y), z the height of that surface"
+    )
+    row_length_mm: PositiveFloat = Field(description="Length available along each row, mm")
+    rows: PositiveInt = Field(description="Number of rows")
+    gap_mm: float = Field(ge=0, description="Gap between modules, along and across rows (mortar), mm")
+    modules: list[MaterialName] = Field(
+        min_length=1, description="Materials to fill with, longest first preferred near a row's end"
+    )
+
+
+class PickPlaceTask(_Strict):
+    """Pick parts from a zone and place them: at fixed targets, or filling rows."""
+
+    kind: Literal["pick_place"]
+    name: str | None = Field(None, description="Name of the task in logs")
+    materials: list[MaterialName] = Field(min_length=1, description="Materials this task picks (any of them)")
+    tool: MaterialName = Field(description="Tool to pick with (a tool of the cell profile)")
+    zone: MaterialName = Field(description="Pickup zone to pick from (a zone of the cell profile)")
+    targets: list[Pose6] | None = Field(
+        None, description="Placement poses of the parts' bottom-face centres, in order (x along the part's length)"
+    )
+    fill_rows: FillRows | None = Field(None, description="Fill rows instead of fixed targets")
+
+    @model_validator(mode="after")
+    def _one_plan(self) -> PickPlaceTask:
+        if (self.targets is None) == (self.fill_rows is None):
+            raise ValueError("give either targets: or fill_rows:, not both or neither")
+        if self.targets is not None and not self.targets:
+            raise ValueError("targets: is empty")
+        return self
+
+
+Task = Annotated[PickPlaceTask, Field(discriminator="kind")]
+
+
+class CalibrationPolicy(_Strict):
+    """When the camera is calibrated on the chessboard."""
+
+    every: Literal["pick", "task", "once", "never"] = Field(
+        "pick", description="Before every pick (the paper), before each task, once per run, or never"
+    )
+
+
+class Recipe(_Strict):
+    """What the cell makes: the materials, and the tasks in order."""
+
+    name: str = Field(description="Name of the recipe")
+    cell: str = Field(description="Path of the cell profile this recipe is written for (relative to the recipe)")
+    materials: dict[MaterialName, MaterialSpec] = Field(description="The material dictionary")
+    calibration: CalibrationPolicy = Field(default_factory=CalibrationPolicy, description="When to calibrate")
+    tasks: list[Task] = Field(min_length=1, description="The tasks, done in order")

@@ -327,11 +327,11 @@ class _Detector:
         long_dir = axis_dir if size_a >= size_b else perp
         yaw = float(wrap_axis_angle_deg(np.degrees(np.arctan2(long_dir[1], long_dir[0]))))
 
-        reason = self._check(corners_px, layer_z, float(np.mean(cam[:, 2])))
+        reason, steps = self._check(corners_px, layer_z, float(np.mean(cam[:, 2])))
         if reason:
             result.rejections.append(Rejection(reason, contour_full, length, width))
             return
-        mat = match_material(length, width, self.materials)
+        mat = match_material(length, width, self.materials, steps)
         if mat is None:
             result.rejections.append(
                 Rejection(f"size {length:.1f} x {width:.1f} mm matches no material", contour_full, length, width)
@@ -420,7 +420,8 @@ class _Detector:
         return pts[has] if has.sum() >= 3 else base
 
     # -- checks ------------------------------------------------------------------------------------
-    def _check(self, corners_px: np.ndarray, layer_z: float, depth_top: float) -> str | None:
+    def _check(self, corners_px: np.ndarray, layer_z: float, depth_top: float) -> tuple[str | None, list[float]]:
+        """Why the rectangle must not be reported (or None), and the height steps seen beside its sides."""
         m = self.p.border_margin_px
         if (
             (corners_px[:, 0] < m).any()
@@ -428,7 +429,7 @@ class _Detector:
             or (corners_px[:, 0] > self.W - 1 - m).any()
             or (corners_px[:, 1] > self.H - 1 - m).any()
         ):
-            return "clipped by the image border"
+            return "clipped by the image border", []
         ch = corners_px / 2.0  # half-resolution pixels
         centre = ch.mean(axis=0)
         hh, wh = self.depth_h.shape
@@ -469,27 +470,32 @@ class _Detector:
             with np.errstate(invalid="ignore"):
                 good = roi_valid & (np.abs(roi_z - layer_z) < self.tol * 1.5)
             if good[interior].mean() < self.p.min_interior_fraction:
-                return "top face is not whole (holes or something on it)"
+                return "top face is not whole (holes or something on it)", []
         # something higher right next to it: it may be partly hidden
         ring = poly_mask(grown(3.0)) & ~poly_mask(grown(1.0))
         with np.errstate(invalid="ignore"):
             higher = roi_z > layer_z + self.tol * 2
         if ring.any() and higher[ring].mean() > 0.03:
-            return "touches something higher (may be partly hidden)"
+            return "touches something higher (may be partly hidden)", []
         # a large region without depth next to a side
         z_table_cam = depth_top + (layer_z - self.table_z)
         shadow_px = self.K[0, 0] * self.p.stereo_baseline_mm * (1.0 / depth_top - 1.0 / max(z_table_cam, depth_top + 1))
         outer = (3.0 * shadow_px + 12.0) / 2.0
         g_in = grown(1.0)
         g_out = grown(outer)
+        steps = []
         for i in range(4):
             j = (i + 1) % 4
             strip = poly_mask(np.array([g_in[i], g_out[i], g_out[j], g_in[j]]))
             if strip.sum() < 10:
                 continue
             if 1.0 - roi_valid[strip].mean() > self.p.max_invalid_side_fraction:
-                return "next to a large region without depth (may be cut off)"
-        return None
+                return "next to a large region without depth (may be cut off)", []
+            with np.errstate(invalid="ignore"):
+                below = roi_z[strip & (roi_z < layer_z - 2.0 * self.tol)]
+            if below.size >= 10:
+                steps.append(layer_z - float(np.median(below)))
+        return None, steps
 
 
 # ------------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ coefficients), ``serial`` (str) and ``frame_number`` (int). Other keys are kept 
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,7 +110,12 @@ class Frame:
             arrays["frame_number"] = np.int64(self.frame_number)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
+        # an ordinary .npz (np.load reads it), deflated at level 1: several times faster than
+        # np.savez_compressed and nearly as small for noisy sensor data
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+            for key, value in arrays.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
         os.replace(tmp, path)
         return path
 

@@ -41,16 +41,26 @@ class Material:
         return max(abs(length_mm - self.length_mm), abs(width_mm - self.width_mm))
 
 
-def match_material(length_mm: float, width_mm: float, materials: Iterable[Material]) -> Material | None:
-    """The material whose length and width are both within tolerance, the closest one when several are."""
+def match_material(
+    length_mm: float, width_mm: float, materials: Iterable[Material], steps_mm: Sequence[float] = ()
+) -> Material | None:
+    """The material whose length and width are both within tolerance, the closest one when several are.
+
+    ``steps_mm`` are the height steps measured beside the part's sides (down to what lies next to it).
+    When materials of the same footprint differ in thickness (an insulation board and a cement board,
+    both 600 x 400), the one whose thickness, or a pile of it, best explains a step is chosen.
+    """
     length_mm, width_mm = max(length_mm, width_mm), min(length_mm, width_mm)
-    best: Material | None = None
-    best_err = float("inf")
-    for m in materials:
-        err = m.size_error_mm(length_mm, width_mm)
-        if err <= m.tolerance_mm and err < best_err:
-            best, best_err = m, err
-    return best
+    fits = [m for m in materials if m.size_error_mm(length_mm, width_mm) <= m.tolerance_mm]
+    if not fits:
+        return None
+
+    def thickness_error(m: Material) -> float:
+        if not steps_mm:
+            return 0.0
+        return min(abs(s - max(1, round(s / m.thickness_mm)) * m.thickness_mm) for s in steps_mm)
+
+    return min(fits, key=lambda m: (round(thickness_error(m), 0), m.size_error_mm(length_mm, width_mm)))
 
 
 def restrict(materials: Sequence[Material], names: Iterable[str]) -> list[Material]:

@@ -36,43 +36,61 @@ def random_pickup_scene(
     gap_mm: float = 20.0,
     table_z: float = 0.0,
     chessboard: Chessboard | None = None,
+    names: list[str] | None = None,
+    max_stack: int = 2,
+    yaw_range_deg: float = 90.0,
 ) -> Scene:
     """Parts laid out at random on the pickup table, some stacked on others.
 
     ``materials`` maps a name to ``(length, width, thickness)`` mm. Parts on the table keep ``gap_mm``
     from each other; a stacked part lies within its support's top face, turned by up to 15 degrees.
-    The layout is the same for the same seed.
+    ``names`` fixes the material of each part in order (then ``n_parts`` is ignored); ``max_stack``
+    is the most parts in one pile; parts on the table are turned by up to ``yaw_range_deg``. Parts
+    that find no room are left out. The layout is the same for
+    the same seed.
     """
     rng = np.random.default_rng(seed)
-    names = sorted(materials)
     x0, y0, x1, y1 = area
     boxes: list[Box] = []
     floor: list[tuple] = []  # footprints of parts on the table
     tops: list[int] = []  # indices of parts with nothing on them yet
-    for i in range(n_parts):
-        name = names[int(rng.integers(len(names)))]
+    level: list[int] = []  # 1 for a part on the table, 2 on one part, ...
+    pile: list[int] = []  # index into floor of the pile each part belongs to
+    sequence = list(names) if names is not None else None
+    kinds = sorted(materials)
+    for i in range(len(sequence) if sequence is not None else n_parts):
+        name = sequence[i] if sequence is not None else kinds[int(rng.integers(len(kinds)))]
         length, width, thick = materials[name]
         placed = False
-        if tops and rng.random() < stack_probability:
+        # piles hold one material, as stock is delivered (a short module is never buried under long ones)
+        stackable = [k for k in tops if level[k] < max_stack and boxes[k].material == name]
+        if stackable and rng.random() < stack_probability:
             # on top of a part with nothing on it yet: turned by up to 8 degrees, its centre within
             # the middle of the support (so it rests stably), overhanging it where it is larger
-            k = tops[int(rng.integers(len(tops)))]
+            k = stackable[int(rng.integers(len(stackable)))]
             sup = boxes[k]
             yaw_sup = np.degrees(np.arctan2(sup.T_base_box[1, 0], sup.T_base_box[0, 0]))
             local = rng.uniform(-1, 1, 2) * [0.2 * sup.size[0], 0.2 * sup.size[1]]
             c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
-            T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw_sup + rng.uniform(-8, 8)])
-            boxes.append(Box((length, width, thick), T, _tint(name, rng), name, f"part{i}"))
-            tops.remove(k)
-            tops.append(len(boxes) - 1)
-            placed = True
+            yaw = yaw_sup + rng.uniform(-8, 8)
+            fp = _footprint(c[0], c[1], yaw, length, width, gap_mm / 2)
+            # an overhang must not reach over the next pile
+            if not any(_overlaps(fp, other) for j, other in enumerate(floor) if j != pile[k]):
+                T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw])
+                boxes.append(Box((length, width, thick), T, tinted_color(name, rng), name, f"part{i}"))
+                tops.remove(k)
+                tops.append(len(boxes) - 1)
+                level.append(level[k] + 1)
+                pile.append(pile[k])
+                placed = True
         if placed:
             continue
         for _ in range(200):
-            yaw = rng.uniform(-90, 90)
+            yaw = rng.uniform(-yaw_range_deg, yaw_range_deg)
             half = 0.5 * np.hypot(length, width)
-            x = rng.uniform(x0 + half, x1 - half)
-            y = rng.uniform(y0 + half, y1 - half)
+            # the centre keeps the whole part in the area whatever its yaw (or sits mid-area if it can't)
+            x = rng.uniform(x0 + half, x1 - half) if x1 - x0 > 2 * half else (x0 + x1) / 2
+            y = rng.uniform(y0 + half, y1 - half) if y1 - y0 > 2 * half else (y0 + y1) / 2
             fp = _footprint(x, y, yaw, length, width, gap_mm / 2)
             if any(_overlaps(fp, other) for other in floor):
                 continue
@@ -83,12 +101,14 @@ def random_pickup_scene(
                 Box(
                     (length, width, thick),
                     pose_from_xyzrpy([x, y, table_z, 0, 0, yaw]),
-                    _tint(name, rng),
+                    tinted_color(name, rng),
                     name,
                     f"part{i}",
                 )
             )
             tops.append(len(boxes) - 1)
+            level.append(1)
+            pile.append(len(floor) - 1)
             break
     return Scene(boxes=boxes, chessboard=chessboard, table_z=table_z, materials=dict(materials))
 
@@ -99,7 +119,7 @@ def _board_footprint(board: Chessboard, grow: float):
     return _footprint(T[0, 3], T[1, 3], yaw, 2 * half[0], 2 * half[1], grow)
 
 
-def _tint(name: str, rng: np.random.Generator) -> tuple[int, int, int]:
+def tinted_color(name: str, rng: np.random.Generator) -> tuple[int, int, int]:
     """The material's colour with the batch-to-batch variation real boards have (+-6 %)."""
     c = np.asarray(material_color(name), float) * rng.uniform(0.94, 1.06)
     return tuple(int(v) for v in np.clip(np.rint(c), 0, 255))  # type: ignore[return-value]

@@ -3,7 +3,7 @@
 Every pixel's ray is cast from the camera centre against the table plane and each box (slab test in
 the box's own frame, only for the pixels inside the box's projected bounding rectangle). Colour is a
 Lambertian shade of each surface's albedo (the chessboard's printed squares are a texture on the
-plate's top face), supersampled 4x4 at silhouette and face edges and over the chessboard, so edges
+plate's top face), supersampled 3x3 at silhouette and face edges and over the chessboard, so edges
 fall at their true sub-pixel places as on a real sensor.
 
 The depth noise model (:class:`DepthNoise`) follows the D435's stereo geometry:
@@ -43,6 +43,25 @@ _AMBIENT, _DIFFUSE = 0.35, 0.65
 _BOARD_BLACK = np.array([22.0, 22.0, 24.0])
 _BOARD_WHITE = np.array([236.0, 236.0, 232.0])
 _BOARD_SIDE = np.array([200.0, 200.0, 200.0])
+
+
+def _silhouette_pixels(cuv: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """Row-major indices of the pixels inside the convex hull of projected points (grown by a pixel)."""
+    gh, gw = grid
+    u0, v0 = np.floor(cuv.min(axis=0)).astype(int) - 2
+    u1, v1 = np.ceil(cuv.max(axis=0)).astype(int) + 2
+    c0, c1 = max(0, u0), min(gw - 1, u1)
+    r0, r1 = max(0, v0), min(gh - 1, v1)
+    if c1 < c0 or r1 < r0:
+        return np.empty(0, dtype=np.int64)
+    if (u1 - u0) * (v1 - v0) > 16 * gh * gw:  # very near the camera: the hull is not worth drawing
+        return (np.arange(r0, r1 + 1)[:, None] * gw + np.arange(c0, c1 + 1)[None, :]).ravel()
+    hull = cv2.convexHull(np.round((cuv - [c0, r0]) * 16).astype(np.int32))
+    mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    rr, cc = np.nonzero(mask)
+    return (rr + r0) * gw + (cc + c0)
 
 
 def default_intrinsics() -> tuple[np.ndarray, int, int]:
@@ -96,6 +115,18 @@ class Render:
     clean_depth_mm: np.ndarray  # float32 (H, W): noise-free depth
 
 
+@dataclass
+class CleanView:
+    """A noise-free view: depth, shaded colour (float RGB) and which object each pixel sees."""
+
+    depth_mm: np.ndarray
+    rgb: np.ndarray
+    object_id: np.ndarray
+    face: np.ndarray
+    K: np.ndarray
+    T_base_cam: np.ndarray
+
+
 class _Solid:
     """An oriented box for ray casting: centre pose, half extents, and how to colour its faces."""
 
@@ -132,6 +163,11 @@ class _Solid:
 class Renderer:
     """Renders a :class:`Scene` from any camera pose and intrinsics."""
 
+    @staticmethod
+    def box_corners(box) -> np.ndarray:
+        """The eight corners (8, 3) of a scene box in the base frame."""
+        return _Solid(box.T_base_center, box.half_extents, box.color).corners()
+
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         self.solids = [_Solid(b.T_base_center, b.half_extents, b.color) for b in scene.boxes]
@@ -143,8 +179,22 @@ class Renderer:
             self.solids.append(_Solid(T_center, half, _BOARD_SIDE, board=(scene.chessboard, T_board_center)))
 
     # -- ray casting ---------------------------------------------------------------------------
-    def _cast(self, uv: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray, want_color: bool = True):
+    def _cast(
+        self,
+        uv: np.ndarray,
+        K: np.ndarray,
+        T_base_cam: np.ndarray,
+        want_color: bool = True,
+        grid=None,
+        candidates: dict[int, np.ndarray] | None = None,
+    ):
         """Cast rays through pixel positions ``uv`` (N, 2).
+
+        Which rays a box is tested against: with ``grid=(H, W)`` (``uv`` is the whole pixel grid in
+        row-major order), the pixels of the box's projected silhouette; with ``candidates``, the ray
+        indices given for each box; otherwise every ray in its projected bounding rectangle. Boxes are
+        tested nearest first, and a ray that already hit something nearer than a box's nearest corner
+        skips that box.
 
         Returns ``(t, obj, face, rgb)``: depth along the camera z axis (inf for no hit), object id,
         face code, and the shaded colour (N, 3) float (None unless ``want_color``).
@@ -170,17 +220,30 @@ class Renderer:
             rgb[hit] = np.asarray(self.scene.table_color, float) * (_AMBIENT + _DIFFUSE * _LIGHT[2])
 
         T_cam_base = invert(T_base_cam)
-        for k, solid in enumerate(self.solids):
-            corners_cam = transform_points(T_cam_base, solid.corners())
-            if np.all(corners_cam[:, 2] > 1.0):
+        corners = [transform_points(T_cam_base, solid.corners()) for solid in self.solids]
+        order = sorted(range(len(self.solids)), key=lambda k: float(corners[k][:, 2].min()))
+        for k in order:
+            solid = self.solids[k]
+            corners_cam = corners[k]
+            near_z = float(corners_cam[:, 2].min())
+            if candidates is not None:
+                sel = candidates.get(k)
+                if sel is None:
+                    continue
+            elif np.all(corners_cam[:, 2] > 1.0):
                 cuv, _ = project(corners_cam, K)
-                u0, v0 = cuv.min(axis=0) - 1.0
-                u1, v1 = cuv.max(axis=0) + 1.0
-                sel = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
+                if grid is not None:
+                    sel = _silhouette_pixels(cuv, grid)
+                else:
+                    u0, v0 = cuv.min(axis=0) - 1.0
+                    u1, v1 = cuv.max(axis=0) + 1.0
+                    sel = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
             elif np.all(corners_cam[:, 2] <= 0):
                 continue
             else:
                 sel = np.arange(n)
+            if sel.size and np.isfinite(near_z):
+                sel = sel[t[sel] > near_z]  # occluded by something nearer than any point of this box
             if sel.size == 0:
                 continue
             Rinv = solid.T_inv[:3, :3]
@@ -231,42 +294,65 @@ class Renderer:
         noise: DepthNoise | None = None,
         seed: int = 0,
         timestamp: float = 0.0,
-        supersample: int = 4,
+        supersample: int = 3,
     ) -> Render:
         """Render depth and colour from a camera at ``T_base_cam`` (4x4, mm).
 
         ``K``, ``width``, ``height`` default to the D435 colour camera at 1280x720; ``noise``
         defaults to :class:`DepthNoise` (pass ``DepthNoise.none()`` for ideal images).
         """
+        clean = self.render_clean(T_base_cam, K, width, height, supersample)
+        return self.apply_noise(clean, noise, seed, timestamp)
+
+    def render_clean(
+        self,
+        T_base_cam: np.ndarray,
+        K: np.ndarray | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        supersample: int = 3,
+    ) -> CleanView:
+        """The noise-free view (geometry and shaded colour); noise is added by :meth:`apply_noise`."""
         if K is None:
             K0, w0, h0 = default_intrinsics()
             K, width, height = K0, width or w0, height or h0
         if width is None or height is None:
             raise ValueError("width and height are needed with explicit intrinsics")
-        noise = DepthNoise() if noise is None else noise
         T_base_cam = np.asarray(T_base_cam, dtype=float)
-        rng = np.random.default_rng(seed)
-
         vv, uu = np.mgrid[0:height, 0:width]
         uv = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(float)
-        t, obj, face, rgb = self._cast(uv, K, T_base_cam)
+        t, obj, face, rgb = self._cast(uv, K, T_base_cam, grid=(height, width))
         t = t.reshape(height, width)
         obj = obj.reshape(height, width)
         face = face.reshape(height, width)
         rgb = rgb.reshape(height, width, 3)
-
         if supersample > 1:
             self._antialias(rgb, obj, face, K, T_base_cam, supersample)
-
         clean = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
-        depth = self._noisy_depth(clean, K, noise, rng)
+        return CleanView(
+            depth_mm=clean,
+            rgb=rgb.astype(np.float32),
+            object_id=obj,
+            face=face,
+            K=np.asarray(K, float),
+            T_base_cam=T_base_cam,
+        )
+
+    def apply_noise(
+        self, clean: CleanView, noise: DepthNoise | None = None, seed: int = 0, timestamp: float = 0.0
+    ) -> Render:
+        """A frame from a clean view with the sensor's noise drawn from ``seed``."""
+        noise = DepthNoise() if noise is None else noise
+        rng = np.random.default_rng(seed)
+        depth = self._noisy_depth(clean.depth_mm, clean.K, noise, rng)
+        rgb = clean.rgb
         if noise.optical_blur_px > 0:
-            rgb = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), noise.optical_blur_px)
+            rgb = cv2.GaussianBlur(rgb, (0, 0), noise.optical_blur_px)
         if noise.color_sigma > 0:
-            rgb = rgb + rng.normal(0.0, noise.color_sigma, rgb.shape).astype(np.float32)
+            rgb = rgb + np.float32(noise.color_sigma) * rng.standard_normal(rgb.shape, dtype=np.float32)
         color = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
-        frame = Frame(depth_mm=depth, color=color, K=K, T_base_cam=T_base_cam, timestamp=timestamp)
-        return Render(frame=frame, object_id=obj, face=face, clean_depth_mm=clean)
+        frame = Frame(depth_mm=depth, color=color, K=clean.K, T_base_cam=clean.T_base_cam, timestamp=timestamp)
+        return Render(frame=frame, object_id=clean.object_id, face=clean.face, clean_depth_mm=clean.depth_mm)
 
     def _antialias(self, rgb, obj, face, K, T_base_cam, s: int) -> None:
         """Replace the colour of edge pixels (and chessboard pixels) by the mean of s x s samples."""
@@ -287,7 +373,16 @@ class Renderer:
         ox, oy = np.meshgrid(offs, offs)
         sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (s*s, 2)
         uv = (np.stack([us, vs], axis=1)[:, None, :] + sub[None, :, :]).reshape(-1, 2).astype(float)
-        _, o2, _, c2 = self._cast(uv, K, T_base_cam)
+        # a sub-pixel ray can only meet a box seen in its pixel's 3x3 neighbourhood (or the board)
+        pad = np.pad(obj, 1, mode="edge")
+        neigh = np.stack([pad[vs + dy, us + dx] for dy in range(3) for dx in range(3)], axis=1)
+        candidates = {}
+        for k in np.unique(neigh):
+            if k < 0:
+                continue
+            px = np.flatnonzero((neigh == k).any(axis=1))
+            candidates[int(k)] = (px[:, None] * (s * s) + np.arange(s * s)[None, :]).ravel()
+        _, o2, _, c2 = self._cast(uv, K, T_base_cam, candidates=candidates)
         c2[o2 == NO_HIT] = 0.0
         rgb[vs, us] = c2.reshape(us.size, s * s, 3).mean(axis=1)
 
@@ -328,7 +423,7 @@ class Renderer:
             band |= bl
         band &= valid
         if noise.sigma_coeff > 0:
-            depth = depth + rng.normal(0.0, 1.0, depth.shape) * noise.sigma_mm(depth)
+            depth = depth + rng.standard_normal(depth.shape, dtype=np.float32) * noise.sigma_mm(depth)
         r = rng.random((h, w))
         if noise.flying_pixel_probability > 0:
             fly = band & (r < noise.flying_pixel_probability) & (other > 0)

@@ -80,8 +80,11 @@ def views() -> list[tuple[np.ndarray, Frame]]:
     out = []
     for k in range(10):
         T = tool_pose(
-            rng.uniform(380, 520), rng.uniform(12, 25), 36.0 * k + rng.uniform(-15, 15),
-            -180.0 + 72.0 * k + rng.uniform(-10, 10), rng.uniform(-15, 15, 2),  # heading 180 - 36 k
+            rng.uniform(380, 520),
+            rng.uniform(12, 25),
+            36.0 * k + rng.uniform(-15, 15),
+            -180.0 + 72.0 * k + rng.uniform(-10, 10),
+            rng.uniform(-15, 15, 2),  # heading 180 - 36 k
         )
         out.append((T, render(T, seed=100 + k)))
     return out
@@ -192,8 +195,10 @@ def synthetic(T_base_tcp: list[np.ndarray]) -> list[np.ndarray]:
 
 def test_every_solver_gets_the_conventions_right_on_exact_poses():
     rng = np.random.default_rng(1)
-    tcp = [tool_pose(rng.uniform(380, 520), rng.uniform(12, 25), rng.uniform(0, 360), rng.uniform(-100, 100))
-           for _ in range(6)]
+    tcp = [
+        tool_pose(rng.uniform(380, 520), rng.uniform(12, 25), rng.uniform(0, 360), rng.uniform(-100, 100))
+        for _ in range(6)
+    ]
     result = solve_hand_eye(tcp, synthetic(tcp), BOARD)
     assert set(result.residuals) == set(ALL_METHODS)
     for name, r in result.residuals.items():
@@ -221,8 +226,11 @@ def test_a_solver_that_is_silently_wrong_is_caught_by_the_hold_out():
 
 def test_a_failing_solver_is_reported_not_raised():
     # Two motions only: OpenCV's Andreff solver cannot normalise its rotation; the others can.
-    tcp = [pose_from_xyzrpy([500, 0, 400, 180, 0, 0]), pose_from_xyzrpy([500, 0, 400, 170, 0, 0]),
-           pose_from_xyzrpy([500, 0, 400, 180, 10, 0])]
+    tcp = [
+        pose_from_xyzrpy([500, 0, 400, 180, 0, 0]),
+        pose_from_xyzrpy([500, 0, 400, 170, 0, 0]),
+        pose_from_xyzrpy([500, 0, 400, 180, 10, 0]),
+    ]
     result = solve_hand_eye(tcp, synthetic(tcp), BOARD)
     failed = {name: r for name, r in result.residuals.items() if not r.ok}
     assert "ANDREFF" in failed and failed["ANDREFF"].error
@@ -268,8 +276,13 @@ def exact_result():
 
 
 def test_file_round_trip(tmp_path, exact_result):
-    path = save_calibration(tmp_path / "cal" / "hand_eye.json", exact_result, camera_serial="213622070123",
-                            tool="vacuum_gripper", date="2024-05-02T10:31:00")
+    path = save_calibration(
+        tmp_path / "cal" / "hand_eye.json",
+        exact_result,
+        camera_serial="213622070123",
+        tool="vacuum_gripper",
+        date="2024-05-02T10:31:00",
+    )
     data = json.loads(path.read_text())
     assert data["format"] == CALIBRATION_FORMAT and data["version"] == 1
     assert data["date"] == "2024-05-02T10:31:00" and data["method"] == exact_result.method
@@ -287,16 +300,18 @@ def test_file_round_trip(tmp_path, exact_result):
 def test_single_shot_result_is_saved_too(tmp_path, views):
     T_base_tcp, frame = views[0]
     result = calibrate_single_shot(frame, T_base_tcp, BOARD, T_BASE_BOARD, method="depth")
-    path = save_calibration(tmp_path / "c.json", result, camera_serial="A1", tool="extruder",
-                            date=datetime(2024, 5, 2, 10, 31))
+    path = save_calibration(
+        tmp_path / "c.json", result, camera_serial="A1", tool="extruder", date=datetime(2024, 5, 2, 10, 31)
+    )
     record = load_calibration(path, camera_serial="A1", tool="extruder")
     assert record.method == "depth" and record.date == "2024-05-02T10:31:00"
     assert record.residuals["rms_mm"] == pytest.approx(result.rms_mm)
 
 
 def test_a_file_for_another_camera_or_tool_is_refused(tmp_path, exact_result):
-    path = save_calibration(tmp_path / "c.json", exact_result, camera_serial="A1", tool="vacuum_gripper",
-                            date="2024-05-02")
+    path = save_calibration(
+        tmp_path / "c.json", exact_result, camera_serial="A1", tool="vacuum_gripper", date="2024-05-02"
+    )
     with pytest.raises(CalibrationError, match=r"camera 'A1', not this camera 'B2'"):
         load_calibration(path, camera_serial="B2", tool="vacuum_gripper")
     with pytest.raises(CalibrationError, match=r"tool 'vacuum_gripper', not the current tool 'extruder'"):

@@ -31,7 +31,7 @@ def score(scene, render, detections):
     return len(set(visible) & used), len(visible), fp, cerr, yerr
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [8, 11])
 def test_overview_from_1000_mm_finds_every_visible_part(cladding, seed):
     scene = random_pickup_scene(CLADDING, 10, seed)
     render = Renderer(scene).render(looking_down(height=1000), seed=seed)

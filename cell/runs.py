@@ -1,0 +1,107 @@
+"""The run store: one folder per run with its event log, artifacts, checkpoint and summary.
+
+``runs/<time>-<recipe>/``: ``events.jsonl`` (one JSON object a line, flushed after each), ``frames/``
+(captured frames, the ``.npz`` frame format), ``overlays/`` (detections drawn, PNG),
+``checkpoint.json`` (what is done, written atomically), ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vision.frame import Frame
+from vision.overlay import save_png
+
+#: Which captured frames a run keeps: every one, those a decision was taken on, or none (overlays are
+#: always kept). A 1280x720 frame is about 3 MB.
+FRAME_POLICIES = ("all", "decisions", "none")
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, default=_jsonable)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class RunStore:
+    """Writes one run's folder. ``clock`` gives the cell's time (simulated in a dry run)."""
+
+    def __init__(self, path: Path, frames: str = "decisions") -> None:
+        self.path = Path(path)
+        (self.path / "frames").mkdir(parents=True, exist_ok=True)
+        (self.path / "overlays").mkdir(parents=True, exist_ok=True)
+        self._events = open(self.path / "events.jsonl", "a", buffering=1)
+        if frames not in FRAME_POLICIES:
+            raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {frames!r}")
+        self.frames = frames
+        self.state = ""
+        self.clock = lambda: 0.0
+
+    @classmethod
+    def create(cls, root: Path, recipe_name: str, **kw) -> RunStore:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+        slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", recipe_name)[:60]
+        path = Path(root) / f"{stamp}-{slug}"
+        k = 1
+        while path.exists():
+            k += 1
+            path = Path(root) / f"{stamp}-{slug}-{k}"
+        return cls(path, **kw)
+
+    def event(self, kind: str, **data: Any) -> None:
+        rec = {
+            "time": round(time.time(), 3),
+            "sim_s": round(float(self.clock()), 3),
+            "state": self.state,
+            "event": kind,
+        }
+        rec.update(data)
+        self._events.write(json.dumps(rec, default=_jsonable) + "\n")
+        self._events.flush()
+
+    def transition(self, t: dict) -> None:
+        self.state = t["state"]
+        self.event("transition", trigger=t["trigger"], source=t["source"], dest=t["state"])
+
+    def save_frame(self, name: str, frame: Frame, decision: bool = True) -> str:
+        """Write a captured frame under ``frames/`` as the policy says; returns its path in the run or ''."""
+        if self.frames == "none" or (self.frames == "decisions" and not decision):
+            return ""
+        rel = Path("frames") / f"{name}.npz"
+        frame.save(self.path / rel)
+        return str(rel)
+
+    def save_image(self, name: str, rgb: np.ndarray) -> str:
+        rel = Path("overlays") / f"{name}.png"
+        save_png(self.path / rel, rgb)
+        return str(rel)
+
+    def write_json(self, name: str, obj: Any) -> Path:
+        p = self.path / name
+        write_json_atomic(p, obj)
+        return p
+
+    def close(self) -> None:
+        self._events.close()

@@ -1,0 +1,142 @@
+"""Building the simulated cell for a recipe, and scoring a dry run against the sim's ground truth.
+
+The sim lays out on each pickup zone enough parts for any order of picks (row filling can take every
+module short or every module long), in piles of one material; its camera is mounted a little off the
+cell profile's nominal mounting (a seeded error of about 1.5 mm and 0.5 degrees), as real mountings
+are, so the run must calibrate to place well.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+
+from drivers.sim.camera import SimCamera
+from drivers.sim.faults import FaultPlan
+from drivers.sim.robot import SimRobot
+from drivers.sim.scene import Chessboard
+from drivers.sim.world import SimTool, SimWorld, ZoneStock, build_world
+from recipes.loader import LoadedRecipe
+from states.context import Placement
+from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy
+
+SPARE_PARTS = 1
+
+
+def stock(loaded: LoadedRecipe) -> list[ZoneStock]:
+    """Parts per zone and material the recipe may need, plus a spare of each."""
+    need: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    mats = {m.name: m for m in loaded.materials}
+    for task in loaded.recipe.tasks:
+        if task.fill_rows is not None:
+            f = task.fill_rows
+            for m in f.modules:
+                per_row = math.floor((f.row_length_mm + f.gap_mm) / (mats[m].length_mm + f.gap_mm))
+                need[task.zone][m] += per_row * f.rows
+        else:
+            for m in task.materials:
+                need[task.zone][m] += len(task.targets or [])
+    out = []
+    for zone in loaded.profile.pickup_zones:
+        if zone.name not in need:
+            continue
+        parts = {
+            m: ((mats[m].length_mm, mats[m].width_mm, mats[m].thickness_mm), n + SPARE_PARTS)
+            for m, n in sorted(need[zone.name].items())
+        }
+        big = max(size[0] for size, _ in parts.values()) > 400  # boards lie on pallets, square to the zone
+        out.append(
+            ZoneStock(area=tuple(zone.area), z=zone.z, parts=parts, max_stack=5, yaw_range_deg=4.0 if big else 90.0)
+        )
+    return out
+
+
+def mounting_error(seed: int) -> np.ndarray:
+    """The sim camera's mounting error: a seeded pose of about 1.5 mm and 0.5 degrees."""
+    rng = np.random.default_rng([seed, 7])
+    t = rng.normal(0.0, 1.0, 3)
+    t *= 1.5 / np.linalg.norm(t)
+    r = rng.normal(0.0, 1.0, 3)
+    r *= 0.5 / np.linalg.norm(r)
+    return pose_from_xyzrpy([*t, *r])
+
+
+def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
+    p = loaded.profile
+    tools = {
+        t.name: SimTool(t.name, pose_from_xyzrpy(t.tcp), [tuple(c) for c in t.cups_mm], t.vacuum_output, t.vacuum_input)
+        for t in p.tools
+    }
+    cam_tool = tools[p.camera.tool]
+    if p.camera.T_tcp_cam is None:
+        raise ValueError("the simulated cell needs camera.T_tcp_cam (the nominal mounting) in the cell profile")
+    T_flange_cam = cam_tool.T_flange_tcp @ pose_from_xyzrpy(p.camera.T_tcp_cam) @ mounting_error(seed)
+    board = Chessboard(tuple(p.chessboard.pattern), p.chessboard.square_mm, pose_from_xyzrpy(p.chessboard.pose))
+    return build_world(
+        stock(loaded),
+        board,
+        tools,
+        p.tools[0].name,
+        T_flange_cam,
+        pose_from_xyzrpy(p.poses.home),
+        seed,
+        table_z=min(z.z for z in p.pickup_zones),
+        faults=faults,
+    )
+
+
+def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int) -> tuple[SimRobot, SimCamera]:
+    p = loaded.profile
+    robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s)
+    return robot, SimCamera(world, seed=seed)
+
+
+def sim_truth(world: SimWorld, loaded: LoadedRecipe, placements: list[Placement]) -> dict:
+    """Each placed part's true pose against its planned pose; targets left empty or filled twice."""
+    mats = {m.name: m for m in loaded.materials}
+    parts = [world.scene.boxes[i] for i in world.parts() if i != world.attached]
+    errors, yaws, double, missing = [], [], [], []
+    planned_targets: list[tuple[str, list[float], str]] = [
+        (p.material, p.planned, f"{p.task}:{p.target}") for p in placements
+    ]
+    for ti, task in enumerate(loaded.recipe.tasks):
+        if task.targets is not None:
+            done = {p.target for p in placements if p.task == ti}
+            for k in range(len(task.targets)):
+                if k not in done:
+                    missing.append(f"{ti}:{k}")
+    for material, planned, label in planned_targets:
+        m = mats[material]
+        T = pose_from_xyzrpy(planned)
+        near = []
+        for b in parts:
+            d = np.linalg.norm(b.T_base_box[:2, 3] - T[:2, 3])
+            if d < m.width_mm / 2 and abs(b.T_base_box[2, 3] - T[2, 3]) < 5.0:
+                near.append((d, b))
+        if not near:
+            missing.append(label)
+            continue
+        if len(near) > 1:
+            double.append(label)
+        _, b = min(near, key=lambda x: x[0])
+        errors.append(float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3])))
+        yaw_true = np.degrees(np.arctan2(b.T_base_box[1, 0], b.T_base_box[0, 0]))
+        yaw_plan = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+        yaws.append(float(axis_angle_difference_deg(yaw_true, yaw_plan)))
+
+    def stats(v):
+        return (
+            {"mean": round(float(np.mean(v)), 4), "max": round(float(np.max(v)), 4)}
+            if v
+            else {"mean": None, "max": None}
+        )
+
+    return {
+        "placement_error_mm": stats(errors),
+        "yaw_error_deg": stats(yaws),
+        "double_placed": double,
+        "missing": missing,
+        "parts_scored": len(errors),
+    }

@@ -1,0 +1,49 @@
+"""Errors of devices. Vendor exceptions are translated at the driver boundary (``raise ... from exc``).
+
+::
+
+    CellError (vision.errors)
+    └── DriverError(device=...)            a device failed or refused
+        ├── ConnectionLost                 the link to the device dropped (or never came up)
+        ├── DriverTimeout                  the device did not answer in time
+        ├── ProtocolError(request, reply)  a garbled or unexpected reply
+        └── MotionRefused(pose=...)        the robot refuses a motion (limits, reach, controller)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vision.errors import CellError
+
+
+class DriverError(CellError):
+    """A device failed; ``device`` names it."""
+
+    def __init__(self, message: str, device: str = "") -> None:
+        self.device = device
+        super().__init__(f"{device}: {message}" if device else message)
+
+
+class ConnectionLost(DriverError):
+    """The connection to a device dropped, or could not be made."""
+
+
+class DriverTimeout(DriverError):
+    """A device did not answer within its timeout."""
+
+
+class ProtocolError(DriverError):
+    """A reply that does not follow the protocol."""
+
+    def __init__(self, message: str, device: str = "", request: str = "", reply: str = "") -> None:
+        self.request, self.reply = request, reply
+        super().__init__(f"{message} (request {request!r}, reply {reply!r})", device)
+
+
+class MotionRefused(DriverError):
+    """The robot refuses to move there; ``pose`` is the refused TCP pose (4x4) when known."""
+
+    def __init__(self, message: str, device: str = "", pose: np.ndarray | None = None) -> None:
+        self.pose = pose
+        super().__init__(message, device)

@@ -1,0 +1,59 @@
+"""The small protocols every device family implements; states only ever see these.
+
+Poses are 4x4 float64 transforms in mm (``T_base_tcp``: the tool centre point in the robot base
+frame). Commands are idempotent (``set_digital_output(ch, True)`` twice is the same as once).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from vision.frame import Frame
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """An arm that moves its TCP, carries one tool and has digital I/O."""
+
+    name: str
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed_mm_s: float) -> None:
+        """Move the TCP in a straight line to ``T_base_tcp``; returns when the robot is there."""
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mm_s: float) -> None:
+        """Move in joint space to the TCP pose ``T_base_tcp`` (the path is not a line)."""
+
+    def tcp_pose(self) -> np.ndarray:
+        """The TCP pose the controller reports now."""
+
+    def set_tool(self, name: str, T_flange_tcp: np.ndarray) -> None:
+        """Declare the tool now on the flange and its TCP."""
+
+    def set_digital_output(self, channel: int, on: bool) -> None: ...
+
+    def digital_input(self, channel: int) -> bool: ...
+
+    def stop(self) -> None:
+        """Stop any motion now (safe to call at any time, also when not moving)."""
+
+    def time_s(self) -> float:
+        """The robot's clock: wall time on a real robot, simulated time in the sim."""
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """An RGB-D camera. ``capture`` leaves ``T_base_cam`` as identity: the caller knows the pose."""
+
+    serial: str
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def capture(self) -> Frame: ...

@@ -1,0 +1,85 @@
+"""The simulated eye-in-hand D435: renders the world from the camera's real pose on the flange.
+
+The frame it returns has ``T_base_cam`` left as identity, as a real camera would: the controller fills
+it in from the robot pose and its own calibration, which may be wrong; the sim renders from the truth.
+The noise-free view is kept while nothing in view moves, so repeated captures (verification averages three)
+only draw new noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.sim.render import DepthNoise, Renderer, default_intrinsics
+from drivers.sim.scene import Scene
+from drivers.sim.world import SimWorld
+from vision.frame import Frame
+from vision.poses import invert
+
+
+class SimCamera:
+    serial = "SIM-D435-0001"
+
+    def __init__(self, world: SimWorld, seed: int = 0, noise: DepthNoise | None = None) -> None:
+        self.world = world
+        self.seed = seed
+        self.noise = noise
+        self.captures = 0
+        self.connected = False
+        self._cache: tuple | None = None
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def close(self) -> None:
+        self.connected = False
+
+    @staticmethod
+    def _in_view(scene: Scene, T_base_cam: np.ndarray) -> bytes:
+        """What of the world the camera can see, as a key: the poses of the boxes in its view."""
+        if not scene.boxes:
+            return b""
+        K, w, h = default_intrinsics()
+        T_cam_base = invert(T_base_cam)
+        corners = np.stack([Renderer.box_corners(b) for b in scene.boxes])  # (n, 8, 3)
+        cam = corners @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+        z = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * cam[..., 0] / z + K[0, 2]
+            v = K[1, 1] * cam[..., 1] / z + K[1, 2]
+        front = (z > 1.0).all(axis=1)
+        inside = ~front | ((u.max(axis=1) >= 0) & (u.min(axis=1) < w) & (v.max(axis=1) >= 0) & (v.min(axis=1) < h))
+        return b"".join(b.T_base_box.tobytes() for b, vis in zip(scene.boxes, inside, strict=True) if vis)
+
+    def capture(self) -> Frame:
+        w = self.world
+        self.captures += 1
+        T_base_cam = w.T_base_cam()
+        scene = w.scene
+        fault = w.faults.pending("missed_detection", w.part_number)
+        hidden = False
+        if fault is not None:
+            fault.value -= 1
+            if fault.value <= 0:
+                fault.fired = True
+            hidden = True
+            scene = Scene(boxes=[], chessboard=w.scene.chessboard, table_z=w.scene.table_z)
+        key = (hidden, T_base_cam.tobytes(), self._in_view(scene, T_base_cam))
+        if self._cache is None or self._cache[0] != key:
+            renderer = Renderer(scene)
+            self._cache = (key, renderer, renderer.render_clean(T_base_cam))
+        _, renderer, clean = self._cache
+        render = renderer.apply_noise(
+            clean, self.noise, seed=self.seed * 1_000_003 + self.captures, timestamp=w.clock_s
+        )
+        w.clock_s += 1.0 / 30.0
+        f = render.frame
+        return Frame(
+            depth_mm=f.depth_mm,
+            color=f.color,
+            K=f.K,
+            T_base_cam=np.eye(4),
+            timestamp=f.timestamp,
+            serial=self.serial,
+            frame_number=self.captures,
+        )

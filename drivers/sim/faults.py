@@ -1,0 +1,75 @@
+"""Faults injected into the simulated cell, for tests and rehearsals.
+
+Written on the command line as ``--fault NAME[=VALUE][@N]`` (repeatable). ``@N`` is the N-th part
+(1-based: the part whose grasp is attempted N-th) or, for ``robot_disconnect``, the N-th motion:
+
+- ``missed_detection[=COUNT][@N]``: while part N is looked for, COUNT captures (default 99) see no parts;
+- ``no_grip[=COUNT][@N]``: COUNT grasp attempts of part N (default 2) get no vacuum;
+- ``drop_part[@N]``: part N drops from the gripper on its way to the assembly;
+- ``robot_disconnect[@N]``: the connection to the robot drops at motion N (default 10).
+
+A fault fires once; a run resumed from its checkpoint starts without the faults that already fired.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+from vision.errors import CellError
+
+KNOWN = {"missed_detection": 99, "no_grip": 2, "drop_part": 1, "robot_disconnect": 1}
+DEFAULT_AT = {"missed_detection": 1, "no_grip": 1, "drop_part": 1, "robot_disconnect": 10}
+_RX = re.compile(r"^(?P<name>[a-z_]+)(?:=(?P<value>[0-9]+))?(?:@(?P<at>[0-9]+))?$")
+
+
+class FaultSpecError(CellError):
+    """A ``--fault`` that cannot be parsed."""
+
+
+@dataclass
+class Fault:
+    name: str
+    value: int
+    at: int
+    fired: bool = False
+
+    def spec(self) -> str:
+        return f"{self.name}={self.value}@{self.at}"
+
+
+@dataclass
+class FaultPlan:
+    """The faults of a run, and what has fired so far."""
+
+    faults: list[Fault] = field(default_factory=list)
+
+    @classmethod
+    def parse(cls, specs: list[str] | None) -> FaultPlan:
+        out = []
+        for spec in specs or []:
+            m = _RX.match(spec.strip())
+            if not m or m["name"] not in KNOWN:
+                raise FaultSpecError(
+                    f"--fault {spec!r}: expected NAME[=VALUE][@N] with NAME one of {', '.join(sorted(KNOWN))}"
+                )
+            name = m["name"]
+            value = int(m["value"]) if m["value"] else KNOWN[name]
+            at = int(m["at"]) if m["at"] else DEFAULT_AT[name]
+            if at < 1:
+                raise FaultSpecError(f"--fault {spec!r}: @N counts from 1")
+            out.append(Fault(name, value, at))
+        return cls(out)
+
+    def pending(self, name: str, at: int) -> Fault | None:
+        for f in self.faults:
+            if f.name == name and f.at == at and not f.fired:
+                return f
+        return None
+
+    def to_json(self) -> list[dict]:
+        return [{"name": f.name, "value": f.value, "at": f.at, "fired": f.fired} for f in self.faults]
+
+    @classmethod
+    def from_json(cls, data: list[dict]) -> FaultPlan:
+        return cls([Fault(d["name"], int(d["value"]), int(d["at"]), bool(d["fired"])) for d in data])

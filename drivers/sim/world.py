@@ -1,0 +1,335 @@
+"""The simulated cell's world: parts on tables, the chessboard, the robot's pose and the tool it holds.
+
+Everything here is ground truth and stays in the sim. The controller sees it only through the sim
+drivers (:mod:`drivers.sim.robot`, :mod:`drivers.sim.camera`), as it would see a real cell.
+
+Physics is kept to what pick and place needs: a vacuum tool picks the highest part whose top face
+lies under all its suction cups (within the tool's compliance), the part then moves rigidly with the
+flange, and on release it settles onto whatever is below it (other parts or the table), keeping its
+position and yaw, so a sloppy pick gives a sloppy place.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from drivers.sim.faults import FaultPlan
+from drivers.sim.layout import random_pickup_scene, tinted_color
+from drivers.sim.scene import Box, Chessboard, Scene
+from vision.poses import invert, pose_from_xyzrpy, transform_points
+
+#: How far (mm) a cup may be above a top face and still grip, and how far the tool's spring gives.
+GRIP_ABOVE_MM = 1.5
+GRIP_COMPLIANCE_MM = 8.0
+
+
+@dataclass
+class SimTool:
+    """A tool as the sim knows it: its real TCP, cups and the I/O channels wired to it."""
+
+    name: str
+    T_flange_tcp: np.ndarray
+    cups_mm: list[tuple[float, float]]
+    vacuum_output: int | None
+    vacuum_input: int | None
+
+
+@dataclass
+class Release:
+    """A part released by the gripper: which, where it settled, at what sim time."""
+
+    part: str
+    T_base_part: np.ndarray
+    time_s: float
+
+
+@dataclass
+class SimWorld:
+    """The state of the simulated cell (see the module docstring)."""
+
+    scene: Scene
+    tools: dict[str, SimTool]
+    T_flange_cam: np.ndarray  # the camera's real mounting on the flange
+    T_base_flange: np.ndarray
+    active_tool: str
+    attached: int | None = None  # index into scene.boxes
+    T_flange_part: np.ndarray | None = None
+    clock_s: float = 0.0
+    version: int = 0  # bumped whenever what the camera would see changes
+    grasps: int = 0  # parts gripped so far
+    releases: list[Release] = field(default_factory=list)
+    faults: FaultPlan = field(default_factory=FaultPlan)
+    log: list[str] = field(default_factory=list)
+
+    # -- queries ----------------------------------------------------------------------------------
+    @property
+    def part_number(self) -> int:
+        """1-based number of the part being worked on: the next to be gripped, or the one held."""
+        return self.grasps + (0 if self.attached is not None else 1)
+
+    def tool(self) -> SimTool:
+        return self.tools[self.active_tool]
+
+    def T_base_tcp(self) -> np.ndarray:
+        return self.T_base_flange @ self.tool().T_flange_tcp
+
+    def T_base_cam(self) -> np.ndarray:
+        return self.T_base_flange @ self.T_flange_cam
+
+    def parts(self) -> list[int]:
+        """Indices of the boxes that are parts (not fixtures)."""
+        return [i for i, b in enumerate(self.scene.boxes) if not b.name.startswith("fixture")]
+
+    def box_pose(self, i: int) -> np.ndarray:
+        if i == self.attached and self.T_flange_part is not None:
+            return self.T_base_flange @ self.T_flange_part
+        return self.scene.boxes[i].T_base_box
+
+    # -- changes ----------------------------------------------------------------------------------
+    def move_flange(self, T_base_flange: np.ndarray) -> None:
+        self.T_base_flange = np.asarray(T_base_flange, float).copy()
+        if self.attached is not None:
+            self.scene.boxes[self.attached].T_base_box = self.T_base_flange @ self.T_flange_part
+        self.version += 1
+
+    def grip(self) -> bool:
+        """Vacuum on: attach the highest part under every cup; returns whether one was gripped."""
+        if self.attached is not None:
+            return True
+        fault = self.faults.pending("no_grip", self.part_number)
+        if fault is not None:
+            fault.value -= 1
+            if fault.value <= 0:
+                fault.fired = True
+            self.log.append(f"fault no_grip: part {self.part_number} not gripped")
+            return False
+        T_tcp = self.T_base_tcp()
+        cups = transform_points(T_tcp, np.array([[x, y, 0.0] for x, y in self.tool().cups_mm]))
+        cup_z = float(T_tcp[2, 3])
+        best, best_z = None, -np.inf
+        for i in self.parts():
+            b = self.scene.boxes[i]
+            local = transform_points(invert(b.T_base_box), cups)
+            L, W, _ = b.size
+            top = float(b.top_center()[2])
+            if not (top - GRIP_COMPLIANCE_MM <= cup_z <= top + GRIP_ABOVE_MM):
+                continue
+            if np.all(np.abs(local[:, 0]) <= L / 2) and np.all(np.abs(local[:, 1]) <= W / 2) and top > best_z:
+                best, best_z = i, top
+        if best is None:
+            return False
+        self.attached = best
+        self.T_flange_part = invert(self.T_base_flange) @ self.scene.boxes[best].T_base_box
+        self.grasps += 1
+        self.version += 1
+        return True
+
+    def release(self) -> None:
+        """Vacuum off: the held part settles onto what is below it."""
+        if self.attached is None:
+            return
+        i = self.attached
+        self.attached = None
+        self.T_flange_part = None
+        self._settle(i)
+        self.releases.append(Release(self.scene.boxes[i].name, self.scene.boxes[i].T_base_box.copy(), self.clock_s))
+        self.version += 1
+
+    def drop(self) -> None:
+        """The held part falls off the gripper (a fault): it lands below where it is."""
+        if self.attached is not None:
+            name = self.scene.boxes[self.attached].name
+            self.release()
+            self.releases.pop()
+            self.log.append(f"fault drop_part: {name} dropped")
+
+    def _settle(self, i: int) -> None:
+        b = self.scene.boxes[i]
+        T = b.T_base_box
+        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+        fp = _footprint(T[0, 3], T[1, 3], yaw, b.size[0], b.size[1])
+        support = self.scene.table_z
+        for j, other in enumerate(self.scene.boxes):
+            if j == i:
+                continue
+            To = other.T_base_box
+            top = float(other.top_center()[2])
+            if top > T[2, 3] + b.size[2]:  # above this part's top: not under it
+                continue
+            fo = _footprint(
+                To[0, 3], To[1, 3], np.degrees(np.arctan2(To[1, 0], To[0, 0])), other.size[0], other.size[1]
+            )
+            kind, region = cv2.rotatedRectangleIntersection(fp, fo)
+            if kind != cv2.INTERSECT_NONE and region is not None and cv2.contourArea(region) > 1.0:
+                support = max(support, top)
+        b.T_base_box = pose_from_xyzrpy([T[0, 3], T[1, 3], support, 0.0, 0.0, yaw])
+
+    # -- persistence (a resumed dry run continues in the same world) --------------------------------
+    def to_json(self) -> dict:
+        return {
+            "boxes": [
+                {
+                    "name": b.name,
+                    "material": b.material,
+                    "size": list(b.size),
+                    "T": b.T_base_box.tolist(),
+                    "color": list(b.color),
+                }
+                for b in self.scene.boxes
+            ],
+            "table_z": self.scene.table_z,
+            "chessboard": None
+            if self.scene.chessboard is None
+            else {
+                "pattern": list(self.scene.chessboard.pattern),
+                "square_mm": self.scene.chessboard.square_mm,
+                "T": self.scene.chessboard.T_base_board.tolist(),
+                "thickness_mm": self.scene.chessboard.thickness_mm,
+                "margin_mm": self.scene.chessboard.margin_mm,
+            },
+            "tools": {
+                n: {
+                    "T_flange_tcp": t.T_flange_tcp.tolist(),
+                    "cups_mm": [list(c) for c in t.cups_mm],
+                    "vacuum_output": t.vacuum_output,
+                    "vacuum_input": t.vacuum_input,
+                }
+                for n, t in self.tools.items()
+            },
+            "T_flange_cam": self.T_flange_cam.tolist(),
+            "T_base_flange": self.T_base_flange.tolist(),
+            "active_tool": self.active_tool,
+            "attached": self.attached,
+            "T_flange_part": None if self.T_flange_part is None else self.T_flange_part.tolist(),
+            "clock_s": self.clock_s,
+            "grasps": self.grasps,
+            "releases": [{"part": r.part, "T": r.T_base_part.tolist(), "time_s": r.time_s} for r in self.releases],
+            "faults": self.faults.to_json(),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> SimWorld:
+        boxes = [
+            Box(tuple(b["size"]), np.array(b["T"]), tuple(b["color"]), b["material"], b["name"]) for b in d["boxes"]
+        ]
+        cb = d.get("chessboard")
+        board = (
+            None
+            if cb is None
+            else Chessboard(
+                tuple(cb["pattern"]), cb["square_mm"], np.array(cb["T"]), cb["margin_mm"], cb["thickness_mm"]
+            )
+        )
+        tools = {
+            n: SimTool(
+                n, np.array(t["T_flange_tcp"]), [tuple(c) for c in t["cups_mm"]], t["vacuum_output"], t["vacuum_input"]
+            )
+            for n, t in d["tools"].items()
+        }
+        return cls(
+            scene=Scene(boxes=boxes, chessboard=board, table_z=d["table_z"]),
+            tools=tools,
+            T_flange_cam=np.array(d["T_flange_cam"]),
+            T_base_flange=np.array(d["T_base_flange"]),
+            active_tool=d["active_tool"],
+            attached=d["attached"],
+            T_flange_part=None if d["T_flange_part"] is None else np.array(d["T_flange_part"]),
+            clock_s=d["clock_s"],
+            grasps=d["grasps"],
+            releases=[Release(r["part"], np.array(r["T"]), r["time_s"]) for r in d["releases"]],
+            faults=FaultPlan.from_json(d["faults"]),
+        )
+
+    def save(self, path) -> None:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as fh:
+            json.dump(self.to_json(), fh)
+        import os
+
+        os.replace(tmp, path)
+
+
+def _footprint(x, y, yaw_deg, length, width):
+    return ((float(x), float(y)), (float(length), float(width)), float(yaw_deg))
+
+
+@dataclass
+class ZoneStock:
+    """What the sim lays out on one pickup zone: its area and height, and parts per material.
+
+    Parts come in piles of one material, at most ``max_stack`` high, the piles laid out at random
+    (turned by up to ``yaw_range_deg``), each part of a pile a little off the one below it.
+    """
+
+    area: tuple[float, float, float, float]
+    z: float
+    parts: Mapping[str, tuple[tuple[float, float, float], int]]  # material -> (size, count)
+    max_stack: int = 4
+    yaw_range_deg: float = 90.0
+
+
+def build_world(
+    zones: Sequence[ZoneStock],
+    chessboard: Chessboard,
+    tools: Mapping[str, SimTool],
+    active_tool: str,
+    T_flange_cam: np.ndarray,
+    T_base_tcp_home: np.ndarray,
+    seed: int,
+    table_z: float = 0.0,
+    faults: FaultPlan | None = None,
+) -> SimWorld:
+    """A world with every zone's parts in piles laid out at random, seeded."""
+    boxes: list[Box] = []
+    k = 0
+    for zi, zone in enumerate(zones):
+        rng = np.random.default_rng([seed, zi])
+        piles: list[tuple[str, int]] = []
+        for m, (_, n) in zone.parts.items():
+            full, rest = divmod(n, zone.max_stack)
+            piles += [(m, zone.max_stack)] * full + ([(m, rest)] if rest else [])
+        order = rng.permutation(len(piles))
+        piles = [piles[i] for i in order]
+        materials = {m: size for m, (size, _) in zone.parts.items()}
+        for _attempt in range(200):
+            layout = random_pickup_scene(
+                materials,
+                len(piles),
+                int(rng.integers(1 << 31)),
+                area=zone.area,
+                stack_probability=0.0,
+                gap_mm=20.0,
+                table_z=zone.z,
+                names=[m for m, _ in piles],
+                yaw_range_deg=zone.yaw_range_deg,
+            )
+            if len(layout.boxes) == len(piles):
+                break
+        else:
+            raise ValueError(f"pickup zone {zi}: no room for {len(piles)} piles in {zone.area}")
+        for base, (m, height) in zip(layout.boxes, piles, strict=True):
+            T = base.T_base_box
+            yaw0 = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+            x0, y0, z = T[0, 3], T[1, 3], T[2, 3]
+            for level in range(height):
+                dx, dy = (0.0, 0.0) if level == 0 else rng.uniform(-12.0, 12.0, 2)
+                dyaw = 0.0 if level == 0 else rng.uniform(-3.0, 3.0)
+                pose = pose_from_xyzrpy([x0 + dx, y0 + dy, z, 0.0, 0.0, yaw0 + dyaw])
+                boxes.append(Box(base.size, pose, tinted_color(m, rng), m, f"p{k:03d}"))
+                k += 1
+                z += base.size[2]
+    scene = Scene(boxes=boxes, chessboard=chessboard, table_z=table_z)
+    tool = tools[active_tool]
+    return SimWorld(
+        scene=scene,
+        tools=dict(tools),
+        T_flange_cam=np.asarray(T_flange_cam, float),
+        T_base_flange=T_base_tcp_home @ invert(tool.T_flange_tcp),
+        active_tool=active_tool,
+        faults=faults or FaultPlan(),
+    )

@@ -1,0 +1,44 @@
+"""Calibrate: look at the chessboard, compute where the camera sits (single shot, as the paper), check it."""
+
+from __future__ import annotations
+
+from states.context import RunContext
+from vision.calibration import BoardSpec, calibrate_single_shot
+from vision.errors import CalibrationError
+from vision.poses import invert, pose_difference, pose_from_xyzrpy
+
+
+def run(ctx: RunContext) -> str:
+    board = ctx.profile.chessboard
+    ctx.travel(pose_from_xyzrpy(ctx.profile.poses.calibration) @ invert(ctx.T_tcp_cam()))
+    n = len(ctx.progress.placements)
+    frame = ctx.capture(f"calibrate_{n:03d}")
+    ctx.keep(f"calibrate_{n:03d}", frame, decision=True)
+    T_base_tcp = ctx.robot.tcp_pose()
+    result = calibrate_single_shot(
+        frame,
+        T_base_tcp,
+        BoardSpec(tuple(board.pattern), board.square_mm),
+        pose_from_xyzrpy(board.pose),
+        max_rms_mm=None,
+    )
+    limit_px = 1.0
+    if result.reprojection_rms_px > limit_px or result.rms_mm > ctx.profile.calibration_max_rms_mm:
+        raise CalibrationError(
+            f"calibration residual too large: {result.rms_mm:.2f} mm, {result.reprojection_rms_px:.2f} px "
+            f"(limits {ctx.profile.calibration_max_rms_mm} mm, {limit_px} px); "
+            "is the chessboard where the profile says, and flat?"
+        )
+    before = ctx.T_tcp_cam()
+    ctx.progress.T_flange_cam = (ctx.T_flange_tcp() @ result.T_tcp_cam).tolist()
+    ctx.progress.calibrated_picks = n
+    ctx.progress.calibrated_task = ctx.progress.task
+    dt, dr = pose_difference(before, result.T_tcp_cam)
+    ctx.event(
+        "calibrated",
+        rms_mm=round(result.rms_mm, 4),
+        reprojection_px=round(result.reprojection_rms_px, 4),
+        change_mm=round(dt, 3),
+        change_deg=round(dr, 4),
+    )
+    return "pick"

@@ -1,0 +1,214 @@
+"""The run context the state routines share: the devices, the recipe, and the progress of the run.
+
+Structure (what the cell is, what the recipe asks) is kept apart from state (what has been done),
+and the state is what the checkpoint stores: :meth:`RunContext.checkpoint` and :meth:`RunContext.restore`
+round-trip it, so a run stopped in Fault continues without redoing or skipping work.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.protocols import Camera, Robot
+from recipes.loader import LoadedRecipe
+from recipes.schema import PickPlaceTask, ToolSpec
+from vision.detect import Detection
+from vision.errors import CellError
+from vision.frame import Frame
+from vision.materials import Material
+from vision.poses import invert, pose_from_xyzrpy, pose_to_xyzrpy
+
+#: Press a vacuum cup this far into a part's top face (the tool's spring takes it), mm.
+PRESS_MM = 2.0
+#: Clearance above parts for approach and retreat, mm.
+CLEARANCE_MM = 80.0
+
+
+class RoutineError(CellError):
+    """A routine cannot go on (no part found, no vacuum, a lost part...); the message says why."""
+
+
+@dataclass
+class Placement:
+    """A part placed: where it was meant to go and what Inspect measured."""
+
+    task: int
+    target: int  # index of the target within the task (fixed list index, or row-filling order)
+    material: str
+    planned: list[float]  # bottom-face centre [x, y, z, roll, pitch, yaw]
+    row: int | None = None
+    measured: list[float] | None = None  # [x, y, yaw] of the bottom-face centre, from Inspect
+    error_mm: float | None = None
+    error_deg: float | None = None
+
+
+@dataclass
+class RowState:
+    """Running counters of row filling: which row, how far along it the next module starts."""
+
+    row: int = 0
+    progress_mm: float = 0.0  # along the row, from the row origin to the next module's start
+    offset_mm: float = 0.0  # measured drift of this row fed forward into the next target
+
+
+@dataclass
+class Progress:
+    """What has been done: the serialisable part of the context (the checkpoint)."""
+
+    task: int = 0
+    placements: list[Placement] = field(default_factory=list)
+    rows: dict[int, RowState] = field(default_factory=dict)
+    active_tool: str | None = None
+    T_flange_cam: list[list[float]] | None = None  # calibrated camera mounting on the flange
+    calibrated_picks: int | None = None  # number of placements when last calibrated
+    calibrated_task: int | None = None
+    holding: str | None = None  # material held
+    T_tcp_part: list[list[float]] | None = None
+    retries: int = 0
+    faults: list[str] = field(default_factory=list)
+    done: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "placements": [p.__dict__ for p in self.placements],
+            "rows": {str(k): v.__dict__ for k, v in self.rows.items()},
+            "active_tool": self.active_tool,
+            "T_flange_cam": self.T_flange_cam,
+            "calibrated_picks": self.calibrated_picks,
+            "calibrated_task": self.calibrated_task,
+            "holding": self.holding,
+            "T_tcp_part": self.T_tcp_part,
+            "retries": self.retries,
+            "faults": list(self.faults),
+            "done": self.done,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Progress:
+        p = cls(**{k: v for k, v in d.items() if k not in ("placements", "rows")})
+        p.placements = [Placement(**x) for x in d.get("placements", [])]
+        p.rows = {int(k): RowState(**v) for k, v in d.get("rows", {}).items()}
+        return p
+
+
+@dataclass
+class RunContext:
+    """Everything a routine needs. ``event`` logs, ``save_frame`` and ``save_image`` keep artifacts."""
+
+    robot: Robot
+    camera: Camera
+    loaded: LoadedRecipe
+    event: Callable[..., None]
+    save_frame: Callable[[str, Frame, bool], str]
+    save_image: Callable[[str, np.ndarray], str]
+    progress: Progress = field(default_factory=Progress)
+    # transient state of the part being worked on
+    chosen: Detection | None = None
+    verify_failures: int = 0
+    error: BaseException | None = None
+
+    # -- structure --------------------------------------------------------------------------------
+    @property
+    def profile(self):
+        return self.loaded.profile
+
+    @property
+    def recipe(self):
+        return self.loaded.recipe
+
+    def material(self, name: str) -> Material:
+        return self.loaded.material(name)
+
+    def task(self) -> PickPlaceTask | None:
+        tasks = self.recipe.tasks
+        return tasks[self.progress.task] if self.progress.task < len(tasks) else None
+
+    def tool_spec(self, name: str | None = None) -> ToolSpec:
+        return self.profile.tool(name or self.progress.active_tool or self.profile.tools[0].name)
+
+    def T_flange_tcp(self, tool: str | None = None) -> np.ndarray:
+        return pose_from_xyzrpy(self.tool_spec(tool).tcp)
+
+    # -- the camera mounting ----------------------------------------------------------------------
+    def T_flange_cam(self) -> np.ndarray:
+        """The camera on the flange: calibrated if it has been, else the profile's nominal mounting."""
+        if self.progress.T_flange_cam is not None:
+            return np.array(self.progress.T_flange_cam)
+        cam = self.profile.camera
+        if cam.T_tcp_cam is None:
+            raise RoutineError("the camera has no mounting: calibrate first or give camera.T_tcp_cam")
+        return self.T_flange_tcp(cam.tool) @ pose_from_xyzrpy(cam.T_tcp_cam)
+
+    def T_tcp_cam(self) -> np.ndarray:
+        return invert(self.T_flange_tcp()) @ self.T_flange_cam()
+
+    def capture(self, name: str) -> Frame:
+        """Capture a frame and fill in ``T_base_cam`` from the robot pose and the camera mounting."""
+        frame = self.camera.capture()
+        frame.T_base_cam = self.robot.tcp_pose() @ self.T_tcp_cam()
+        return frame
+
+    def keep(self, name: str, frame: Frame, decision: bool) -> None:
+        """Keep a captured frame in the run (``decision``: a choice or a measurement was taken on it)."""
+        path = self.save_frame(name, frame, decision)
+        self.event("capture", name=name, frame=path or None, decision=decision)
+
+    # -- motion helpers -----------------------------------------------------------------------------
+    def travel(self, T_base_tcp: np.ndarray, joint: bool = False) -> None:
+        speed = min(self.profile.speeds.travel_mm_s, self.profile.speeds.max_mm_s)
+        (self.robot.move_joint if joint else self.robot.move_linear)(T_base_tcp, speed)
+
+    def approach(self, T_base_tcp: np.ndarray) -> None:
+        self.robot.move_linear(T_base_tcp, min(self.profile.speeds.approach_mm_s, self.profile.speeds.max_mm_s))
+
+    def camera_over(self, x: float, y: float, z_cam: float, yaw_deg: float) -> np.ndarray:
+        """The TCP pose that puts the camera at (x, y, z_cam) looking down, its x axis along ``yaw_deg``.
+
+        Of the two camera yaws that look the same (``yaw`` and ``yaw + 180``), the one that turns the
+        wrist least from where it is now.
+        """
+        here = self.robot.tcp_pose()
+        best, best_turn = None, np.inf
+        for yaw in (yaw_deg, yaw_deg + 180.0):
+            T = pose_from_xyzrpy([x, y, z_cam, 180.0, 0.0, yaw]) @ invert(self.T_tcp_cam())
+            turn = _yaw_turn(here, T)
+            if turn < best_turn:
+                best, best_turn = T, turn
+        return best
+
+    def tool_down_at(self, x: float, y: float, z: float, yaw_deg: float) -> np.ndarray:
+        """The TCP pose at (x, y, z), tool pointing down, TCP x along ``yaw_deg`` or ``yaw + 180``."""
+        here = self.robot.tcp_pose()
+        cands = [pose_from_xyzrpy([x, y, z, 180.0, 0.0, yaw]) for yaw in (yaw_deg, yaw_deg + 180.0)]
+        return min(cands, key=lambda T: _yaw_turn(here, T))
+
+    def vacuum(self, on: bool) -> None:
+        tool = self.tool_spec()
+        if tool.vacuum_output is None:
+            raise RoutineError(f"tool {tool.name!r} has no vacuum_output in the cell profile")
+        self.robot.set_digital_output(tool.vacuum_output, on)
+
+    def vacuum_sensed(self) -> bool:
+        tool = self.tool_spec()
+        if tool.vacuum_input is None:
+            return True  # no sensor: trust the output
+        return self.robot.digital_input(tool.vacuum_input)
+
+
+def _yaw_turn(a: np.ndarray, b: np.ndarray) -> float:
+    """How far (deg) the tool turns about base z from pose a to pose b (the wrist's unwinding cost)."""
+    ya = pose_to_xyzrpy(a)[5]
+    yb = pose_to_xyzrpy(b)[5]
+    return float(abs((yb - ya + 180.0) % 360.0 - 180.0))
+
+
+def circular_axis_mean_deg(angles_deg: list[float]) -> float:
+    """Mean of axis angles (period 180 degrees), in (-90, 90]."""
+    a = np.radians(np.asarray(angles_deg, float) * 2.0)
+    m = np.degrees(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) / 2.0
+    return float(m if m > -90.0 else m + 180.0)

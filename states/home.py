@@ -1,0 +1,57 @@
+"""Home: move to the home pose (a joint move, which unwinds the wrist), then decide what comes next."""
+
+from __future__ import annotations
+
+from recipes.schema import PickPlaceTask
+from states.context import RunContext
+from states.targets import allowed_materials
+from vision.poses import pose_from_xyzrpy
+
+
+def calibration_due(ctx: RunContext) -> bool:
+    every = ctx.recipe.calibration.every
+    p = ctx.progress
+    if every == "never":
+        return False
+    if p.T_flange_cam is None:
+        return True
+    if every == "once":
+        return False
+    if every == "task":
+        return p.calibrated_task != p.task
+    return p.calibrated_picks != len(p.placements)  # "pick": before every pick
+
+
+def _next_open_task(ctx: RunContext) -> PickPlaceTask | None:
+    p = ctx.progress
+    materials = {m.name: m for m in ctx.loaded.materials}
+    while (task := ctx.task()) is not None:
+        placed = sum(1 for x in p.placements if x.task == p.task)
+        state = p.rows.setdefault(p.task, _new_row()) if task.fill_rows else None
+        if allowed_materials(task, placed, state, materials):
+            return task
+        ctx.event("task_done", task=p.task, placed=placed)
+        p.task += 1
+    return None
+
+
+def _new_row():
+    from states.context import RowState
+
+    return RowState()
+
+
+def run(ctx: RunContext) -> str:
+    ctx.travel(pose_from_xyzrpy(ctx.profile.poses.home), joint=True)
+    if ctx.progress.holding is not None:
+        if ctx.vacuum_sensed():
+            return "place"  # resumed with a part in hand
+        ctx.event("part_lost", material=ctx.progress.holding)
+        ctx.progress.holding = None
+        ctx.vacuum(False)
+    task = _next_open_task(ctx)
+    if task is None:
+        return "finished"
+    if task.tool != ctx.progress.active_tool:
+        return "change_tool"
+    return "calibrate" if calibration_due(ctx) else "pick"

@@ -1,0 +1,62 @@
+"""Place: the next target (a fixed list, or row filling), a slow place, vacuum off, retreat."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from states.context import CLEARANCE_MM, PRESS_MM, Placement, RoutineError, RowState, RunContext, _yaw_turn
+from states.targets import advance_rows, commit_row, row_target
+from vision.poses import invert, pose_from_xyzrpy, pose_to_xyzrpy
+
+
+def next_target(ctx: RunContext, material_name: str) -> tuple[np.ndarray, int, int | None]:
+    """(bottom-face-centre pose 4x4, target index, row) for the part in hand."""
+    task = ctx.task()
+    assert task is not None
+    p = ctx.progress
+    index = sum(1 for x in p.placements if x.task == p.task)
+    if task.fill_rows is None:
+        assert task.targets is not None
+        if index >= len(task.targets):
+            raise RoutineError(f"task {p.task} has no target left for the {material_name} in hand")
+        return pose_from_xyzrpy(task.targets[index]), index, None
+    materials = {m.name: m for m in ctx.loaded.materials}
+    state = p.rows.setdefault(p.task, RowState())
+    fits = advance_rows(task.fill_rows, state, materials)
+    if material_name not in fits:
+        raise RoutineError(f"the {material_name} in hand does not fit in row {state.row} (fits: {fits or 'none'})")
+    return row_target(task.fill_rows, state, materials[material_name], materials), index, state.row
+
+
+def run(ctx: RunContext) -> str:
+    p = ctx.progress
+    if p.holding is None or p.T_tcp_part is None:
+        raise RoutineError("Place without a part in hand")
+    material = ctx.material(p.holding)
+    T_target, index, row = next_target(ctx, material.name)
+    T_tcp_part = np.array(p.T_tcp_part)
+    # the part's top face goes to the target raised by its thickness; of the two equivalent yaws
+    # (a rectangle turned by 180 degrees is the same), the one that turns the wrist least
+    here = ctx.robot.tcp_pose()
+    cands = []
+    for flip in (0.0, 180.0):
+        T_top = T_target @ pose_from_xyzrpy([0, 0, material.thickness_mm, 0, 0, flip])
+        cands.append(T_top @ invert(T_tcp_part))
+    T_place = min(cands, key=lambda T: _yaw_turn(here, T))
+    above = T_place.copy()
+    above[2, 3] += CLEARANCE_MM + PRESS_MM
+    ctx.travel(above)
+    if not ctx.vacuum_sensed():
+        raise RoutineError(f"{material.name} lost on the way to the assembly (vacuum sensor off); it lies somewhere")
+    ctx.approach(T_place)
+    ctx.vacuum(False)
+    p.holding = None
+    p.T_tcp_part = None
+    planned = [round(float(v), 4) for v in pose_to_xyzrpy(T_target)]
+    p.placements.append(Placement(task=p.task, target=index, material=material.name, planned=planned, row=row))
+    task = ctx.task()
+    if task is not None and task.fill_rows is not None:
+        commit_row(task.fill_rows, p.rows[p.task], material)
+    ctx.approach(above)
+    ctx.event("placed", material=material.name, target=index, row=row, planned=planned)
+    return "inspect"
