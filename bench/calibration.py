@@ -131,8 +131,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 failures.append(f"seed {seed} single-shot {method}: {exc}")
                 continue
             d_mm, d_deg = pose_difference(T_TCP_CAM, result.T_tcp_cam)
-            for key, value in (("mm", d_mm), ("deg", d_deg), ("rms_mm", result.rms_mm),
-                               ("reprojection_px", result.reprojection_rms_px)):
+            for key, value in (
+                ("mm", d_mm),
+                ("deg", d_deg),
+                ("rms_mm", result.rms_mm),
+                ("reprojection_px", result.reprojection_rms_px),
+            ):
                 single[method][key].append(value)
 
     # -- multi-pose ------------------------------------------------------------------------------
@@ -153,16 +157,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         d_mm, d_deg = pose_difference(T_TCP_CAM, result.T_tcp_cam)
         b_mm, b_deg = pose_difference(T_BASE_BOARD, result.T_base_board)
-        for key, value in (("method", result.method), ("mm", d_mm), ("deg", d_deg), ("board_mm", b_mm),
-                           ("board_deg", b_deg)):
+        for key, value in (
+            ("method", result.method),
+            ("mm", d_mm),
+            ("deg", d_deg),
+            ("board_mm", b_mm),
+            ("board_deg", b_deg),
+        ):
             chosen[key].append(value)
         for name, r in result.residuals.items():
             if not r.ok or r.T_tcp_cam is None:
                 per_method[name]["failed"].append(1.0)
                 continue
             e_mm, e_deg = pose_difference(T_TCP_CAM, r.T_tcp_cam)
-            for key, value in (("mm", e_mm), ("deg", e_deg), ("holdout_rms_mm", r.holdout_rms_mm),
-                               ("holdout_rot_deg", r.holdout_rot_deg)):
+            for key, value in (
+                ("mm", e_mm),
+                ("deg", e_deg),
+                ("holdout_rms_mm", r.holdout_rms_mm),
+                ("holdout_rot_deg", r.holdout_rot_deg),
+            ):
                 per_method[name][key].append(value)
 
     out = {
@@ -177,11 +190,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             "trials": args.trials,
             "views_per_trial": args.views,
         },
-        "corners_px": {d: {"mean_of_view_means": stats(corner_err[d])["mean"], "max": stats(corner_max[d])["max"]}
-                       for d in corner_err},
+        "corners_px": {
+            d: {"mean_of_view_means": stats(corner_err[d])["mean"], "max": stats(corner_max[d])["max"]}
+            for d in corner_err
+        },
         "single_shot": {
-            m: {"error_mm": stats(v["mm"]), "error_deg": stats(v["deg"]), "rms_mm": stats(v["rms_mm"]),
-                "reprojection_px": stats(v["reprojection_px"]), "n": len(v["mm"])}
+            m: {
+                "error_mm": stats(v["mm"]),
+                "error_deg": stats(v["deg"]),
+                "rms_mm": stats(v["rms_mm"]),
+                "reprojection_px": stats(v["reprojection_px"]),
+                "n": len(v["mm"]),
+            }
             for m, v in single.items()
         },
         "multi_pose": {
@@ -191,9 +211,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             "board_error_mm": stats(chosen["board_mm"]),
             "board_error_deg": stats(chosen["board_deg"]),
             "methods": {
-                m: {"error_mm": stats(v["mm"]), "error_deg": stats(v["deg"]),
-                    "holdout_rms_mm": stats(v["holdout_rms_mm"]), "holdout_rot_deg": stats(v["holdout_rot_deg"]),
-                    "failed_trials": len(v["failed"])}
+                m: {
+                    "error_mm": stats(v["mm"]),
+                    "error_deg": stats(v["deg"]),
+                    "holdout_rms_mm": stats(v["holdout_rms_mm"]),
+                    "holdout_rot_deg": stats(v["holdout_rot_deg"]),
+                    "failed_trials": len(v["failed"]),
+                }
                 for m, v in per_method.items()
             },
         },

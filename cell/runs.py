@@ -11,6 +11,7 @@ import json
 import os
 import re
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,10 @@ class RunStore:
         self.frames = frames
         self.state = ""
         self.clock = lambda: 0.0
+        # frames and overlays are compressed and written by one background thread while the run goes
+        # on (zlib and PNG encoding release the GIL); close() waits for them
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-writer")
+        self._pending: list[Future] = []
 
     @classmethod
     def create(cls, root: Path, recipe_name: str, **kw) -> RunStore:
@@ -90,13 +95,30 @@ class RunStore:
         if self.frames == "none" or (self.frames == "decisions" and not decision):
             return ""
         rel = Path("frames") / f"{name}.npz"
-        frame.save(self.path / rel)
+        self._submit(frame.save, self.path / rel)
         return str(rel)
 
     def save_image(self, name: str, rgb: np.ndarray) -> str:
         rel = Path("overlays") / f"{name}.png"
-        save_png(self.path / rel, rgb)
+        self._submit(save_png, self.path / rel, rgb)
         return str(rel)
+
+    def _submit(self, fn, *args) -> None:
+        still = []
+        for f in self._pending:
+            if f.done():
+                f.result()  # a write error surfaces now, not at the end of the run
+            else:
+                still.append(f)
+        while len(still) > 8:  # keep at most a few frames waiting in memory
+            still.pop(0).result()
+        self._pending = [*still, self._writer.submit(fn, *args)]
+
+    def flush(self) -> None:
+        """Wait for the artifacts being written; raises the first write error."""
+        pending, self._pending = self._pending, []
+        for f in pending:
+            f.result()
 
     def write_json(self, name: str, obj: Any) -> Path:
         p = self.path / name
@@ -104,4 +126,8 @@ class RunStore:
         return p
 
     def close(self) -> None:
-        self._events.close()
+        try:
+            self.flush()
+        finally:
+            self._writer.shutdown(wait=True)
+            self._events.close()

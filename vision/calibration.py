@@ -418,8 +418,12 @@ class SingleShotCalibration:
 
     def residual_summary(self) -> dict[str, Any]:
         """The residuals as plain JSON values (mm, pixels)."""
-        return {"kind": "single_shot", "rms_mm": self.rms_mm, "reprojection_rms_px": self.reprojection_rms_px,
-                "n_corners": self.n_corners}
+        return {
+            "kind": "single_shot",
+            "rms_mm": self.rms_mm,
+            "reprojection_rms_px": self.reprojection_rms_px,
+            "n_corners": self.n_corners,
+        }
 
 
 def calibrate_single_shot(
@@ -487,8 +491,12 @@ def calibrate_single_shot(
     uv, _ = cv2.projectPoints(seen, np.zeros(3), np.zeros(3), frame.K, _dist(frame.dist))
     reprojection = float(np.sqrt(np.mean(np.sum((uv.reshape(-1, 2) - corners_px) ** 2, axis=1))))
     return SingleShotCalibration(
-        T_tcp_cam=invert(T_base_tcp) @ T_base_cam, T_base_cam=T_base_cam, rms_mm=rms,
-        reprojection_rms_px=reprojection, n_corners=int(ok.sum()), method=method,
+        T_tcp_cam=invert(T_base_tcp) @ T_base_cam,
+        T_base_cam=T_base_cam,
+        rms_mm=rms,
+        reprojection_rms_px=reprojection,
+        n_corners=int(ok.sum()),
+        method=method,
     )
 
 
@@ -578,8 +586,10 @@ def _solve(method: str, T_base_tcp: list[np.ndarray], T_cam_board: list[np.ndarr
     if method in HAND_EYE_METHODS:
         # inputs gripper->base (T_base_tcp) and target->camera (T_cam_board); output camera->gripper
         R, t = cv2.calibrateHandEye(
-            [T[:3, :3] for T in T_base_tcp], [T[:3, 3:] for T in T_base_tcp],
-            [T[:3, :3] for T in T_cam_board], [T[:3, 3:] for T in T_cam_board],
+            [T[:3, :3] for T in T_base_tcp],
+            [T[:3, 3:] for T in T_base_tcp],
+            [T[:3, :3] for T in T_cam_board],
+            [T[:3, 3:] for T in T_cam_board],
             method=HAND_EYE_METHODS[method],
         )
         T_tcp_cam = np.eye(4)
@@ -589,8 +599,10 @@ def _solve(method: str, T_base_tcp: list[np.ndarray], T_cam_board: list[np.ndarr
         # (T_board_base) and gripper->camera (T_cam_tcp)
         T_tcp_base = [invert(T) for T in T_base_tcp]
         _, _, R, t = cv2.calibrateRobotWorldHandEye(
-            [T[:3, :3] for T in T_cam_board], [T[:3, 3:] for T in T_cam_board],
-            [T[:3, :3] for T in T_tcp_base], [T[:3, 3:] for T in T_tcp_base],
+            [T[:3, :3] for T in T_cam_board],
+            [T[:3, 3:] for T in T_cam_board],
+            [T[:3, :3] for T in T_tcp_base],
+            [T[:3, 3:] for T in T_tcp_base],
             method=ROBOT_WORLD_METHODS[method],
         )
         T_cam_tcp = np.eye(4)
@@ -640,8 +652,9 @@ def _evaluate(
                 tcp = T_base_tcp[:k] + T_base_tcp[k + 1 :]
                 cam = T_cam_board[:k] + T_cam_board[k + 1 :]
                 Xk = _solve(method, tcp, cam)
-                mm, deg = _pose_errors(_mean_pose(_board_poses(Xk, tcp, cam)), [T_base_tcp[k] @ Xk @ T_cam_board[k]],
-                                       corners)
+                mm, deg = _pose_errors(
+                    _mean_pose(_board_poses(Xk, tcp, cam)), [T_base_tcp[k] @ Xk @ T_cam_board[k]], corners
+                )
                 sq_mm.append(mm**2)
                 sq_deg.append(deg**2)
             hold_mm, hold_deg = float(np.sqrt(np.mean(sq_mm))), float(np.sqrt(np.mean(sq_deg)))
@@ -652,8 +665,15 @@ def _evaluate(
     values = (fit_mm, fit_deg) + ((hold_mm, hold_deg) if n >= 4 else ())
     if not all(math.isfinite(v) for v in values):
         return MethodResidual(method=method, ok=False, T_tcp_cam=X, error="non-finite residuals")
-    return MethodResidual(method=method, ok=True, T_tcp_cam=X, fit_rms_mm=fit_mm, fit_rot_deg=fit_deg,
-                          holdout_rms_mm=hold_mm, holdout_rot_deg=hold_deg)
+    return MethodResidual(
+        method=method,
+        ok=True,
+        T_tcp_cam=X,
+        fit_rms_mm=fit_mm,
+        fit_rot_deg=fit_deg,
+        holdout_rms_mm=hold_mm,
+        holdout_rot_deg=hold_deg,
+    )
 
 
 def check_motions(T_base_tcp: Sequence[np.ndarray]) -> float:
@@ -741,8 +761,11 @@ def solve_hand_eye(
     best = min(good, key=lambda r: r.score_mm)
     assert best.T_tcp_cam is not None
     return HandEyeCalibration(
-        T_tcp_cam=best.T_tcp_cam, method=best.method, residuals=residuals,
-        T_base_board=_mean_pose(_board_poses(best.T_tcp_cam, tcp, cam)), n_views=n,
+        T_tcp_cam=best.T_tcp_cam,
+        method=best.method,
+        residuals=residuals,
+        T_base_board=_mean_pose(_board_poses(best.T_tcp_cam, tcp, cam)),
+        n_views=n,
     )
 
 
@@ -892,8 +915,11 @@ def load_calibration(path: str | os.PathLike[str], *, camera_serial: str, tool: 
             f"unsupported calibration file version {data.get('version')!r} "
             f"(this controller reads version {CALIBRATION_VERSION})"
         )
-    missing = [k for k in ("camera_serial", "tool", "date", "method", "T_tcp_cam", "T_tcp_cam_xyzrpy", "residuals")
-               if k not in data]
+    missing = [
+        k
+        for k in ("camera_serial", "tool", "date", "method", "T_tcp_cam", "T_tcp_cam_xyzrpy", "residuals")
+        if k not in data
+    ]
     if missing:
         raise bad(f"missing key(s) {', '.join(missing)}")
     for key in ("camera_serial", "tool", "method"):
@@ -910,8 +936,10 @@ def load_calibration(path: str | os.PathLike[str], *, camera_serial: str, tool: 
     if T.shape != (4, 4) or not is_rigid(T, tol=1e-6):
         raise bad("T_tcp_cam must be a 4x4 rigid transform (orthonormal rotation, last row 0 0 0 1)")
     xyzrpy = data["T_tcp_cam_xyzrpy"]
-    if not isinstance(xyzrpy, dict) or set(xyzrpy) != set(_XYZRPY) or not all(
-        isinstance(xyzrpy[k], int | float) and not isinstance(xyzrpy[k], bool) for k in _XYZRPY
+    if (
+        not isinstance(xyzrpy, dict)
+        or set(xyzrpy) != set(_XYZRPY)
+        or not all(isinstance(xyzrpy[k], int | float) and not isinstance(xyzrpy[k], bool) for k in _XYZRPY)
     ):
         raise bad(f"T_tcp_cam_xyzrpy must be an object with the numbers {', '.join(_XYZRPY)}")
     d_mm, d_deg = pose_difference(T, pose_from_xyzrpy([xyzrpy[k] for k in _XYZRPY]))
@@ -926,5 +954,12 @@ def load_calibration(path: str | os.PathLike[str], *, camera_serial: str, tool: 
         mismatches.append(f"tool {data['tool']!r}, not the current tool {tool!r}")
     if mismatches:
         raise bad(f"calibration made for {' and '.join(mismatches)}")
-    return CalibrationRecord(T_tcp_cam=T, camera_serial=data["camera_serial"], tool=data["tool"], date=date,
-                             method=data["method"], residuals=data["residuals"], path=Path(path))
+    return CalibrationRecord(
+        T_tcp_cam=T,
+        camera_serial=data["camera_serial"],
+        tool=data["tool"],
+        date=date,
+        method=data["method"],
+        residuals=data["residuals"],
+        path=Path(path),
+    )

@@ -23,6 +23,8 @@ Every random draw comes from one seeded generator.
 
 from __future__ import annotations
 
+import functools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -43,6 +45,21 @@ _AMBIENT, _DIFFUSE = 0.35, 0.65
 _BOARD_BLACK = np.array([22.0, 22.0, 24.0])
 _BOARD_WHITE = np.array([236.0, 236.0, 232.0])
 _BOARD_SIDE = np.array([200.0, 200.0, 200.0])
+
+
+_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="render")
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(K_bytes: bytes, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel centres (H*W, 2) in row-major order and their camera-frame rays (z = 1), per camera."""
+    K = np.frombuffer(K_bytes, dtype=float).reshape(3, 3)
+    vv, uu = np.mgrid[0:height, 0:width]
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(float)
+    rays = rays_for_pixels(K, uv)
+    uv.flags.writeable = False
+    rays.flags.writeable = False
+    return uv, rays
 
 
 def _silhouette_pixels(cuv: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
@@ -125,6 +142,7 @@ class CleanView:
     face: np.ndarray
     K: np.ndarray
     T_base_cam: np.ndarray
+    structure: tuple | None = None  # cached geometry of the depth noise (see Renderer._depth_structure)
 
 
 class _Solid:
@@ -187,6 +205,8 @@ class Renderer:
         want_color: bool = True,
         grid=None,
         candidates: dict[int, np.ndarray] | None = None,
+        rays_cam: np.ndarray | None = None,
+        row0: int = 0,
     ):
         """Cast rays through pixel positions ``uv`` (N, 2).
 
@@ -202,22 +222,23 @@ class Renderer:
         n = len(uv)
         R = T_base_cam[:3, :3]
         C = T_base_cam[:3, 3]
-        D = rays_for_pixels(K, uv) @ R.T  # base-frame directions, scaled so t is camera-frame z
-        t = np.full(n, np.inf)
-        obj = np.full(n, NO_HIT, dtype=np.int16)
-        face = np.zeros(n, dtype=np.int8)
-        rgb = np.zeros((n, 3)) if want_color else None
-
+        if rays_cam is None:
+            rays_cam = rays_for_pixels(K, uv)
+        D = rays_cam @ R.T  # base-frame directions, scaled so t is camera-frame z
         # table plane z = table_z, seen from above only
         dz = D[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = (self.scene.table_z - C[2]) / dz
         hit = (dz < 0) & (tt > 0) if C[2] > self.scene.table_z else np.zeros(n, bool)
-        t[hit] = tt[hit]
-        obj[hit] = TABLE_ID
-        face[hit] = TOP_FACE
+        t = np.where(hit, tt, np.inf)
+        obj = np.where(hit, np.int16(TABLE_ID), np.int16(NO_HIT)).astype(np.int16)
+        face = np.where(hit, np.int8(TOP_FACE), np.int8(0)).astype(np.int8)
+        rgb = None
         if want_color:
-            rgb[hit] = np.asarray(self.scene.table_color, float) * (_AMBIENT + _DIFFUSE * _LIGHT[2])
+            table_rgb = np.asarray(self.scene.table_color, float) * (_AMBIENT + _DIFFUSE * _LIGHT[2])
+            rgb = np.empty((n, 3))
+            rgb[:] = table_rgb
+            rgb[~hit] = 0.0
 
         T_cam_base = invert(T_base_cam)
         corners = [transform_points(T_cam_base, solid.corners()) for solid in self.solids]
@@ -233,7 +254,7 @@ class Renderer:
             elif np.all(corners_cam[:, 2] > 1.0):
                 cuv, _ = project(corners_cam, K)
                 if grid is not None:
-                    sel = _silhouette_pixels(cuv, grid)
+                    sel = _silhouette_pixels(cuv - np.array([0.0, row0]), grid)
                 else:
                     u0, v0 = cuv.min(axis=0) - 1.0
                     u1, v1 = cuv.max(axis=0) + 1.0
@@ -319,9 +340,16 @@ class Renderer:
         if width is None or height is None:
             raise ValueError("width and height are needed with explicit intrinsics")
         T_base_cam = np.asarray(T_base_cam, dtype=float)
-        vv, uu = np.mgrid[0:height, 0:width]
-        uv = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(float)
-        t, obj, face, rgb = self._cast(uv, K, T_base_cam, grid=(height, width))
+        uv, rays = _pixel_grid(np.asarray(K, float).tobytes(), width, height)
+        # two bands of rows cast in parallel (numpy releases the GIL in its array loops)
+        cut = height // 2
+
+        def band(r0: int, r1: int):
+            sl = slice(r0 * width, r1 * width)
+            return self._cast(uv[sl], K, T_base_cam, grid=(r1 - r0, width), rays_cam=rays[sl], row0=r0)
+
+        parts = list(_POOL.map(lambda b: band(*b), [(0, cut), (cut, height)]))
+        t, obj, face, rgb = (np.concatenate([p[i] for p in parts]) for i in range(4))
         t = t.reshape(height, width)
         obj = obj.reshape(height, width)
         face = face.reshape(height, width)
@@ -344,13 +372,16 @@ class Renderer:
         """A frame from a clean view with the sensor's noise drawn from ``seed``."""
         noise = DepthNoise() if noise is None else noise
         rng = np.random.default_rng(seed)
-        depth = self._noisy_depth(clean.depth_mm, clean.K, noise, rng)
+        depth = self._noisy_depth(clean, noise, rng)
         rgb = clean.rgb
         if noise.optical_blur_px > 0:
             rgb = cv2.GaussianBlur(rgb, (0, 0), noise.optical_blur_px)
         if noise.color_sigma > 0:
-            rgb = rgb + np.float32(noise.color_sigma) * rng.standard_normal(rgb.shape, dtype=np.float32)
-        color = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+            grain = np.empty(rgb.shape, np.float32)
+            cv2.setRNGSeed(int(rng.integers(1 << 31)))  # OpenCV's generator, seeded from ours
+            cv2.randn(grain, 0.0, float(noise.color_sigma))
+            rgb = cv2.add(rgb, grain)
+        color = cv2.convertScaleAbs(cv2.max(rgb, 0.0))  # rounds and saturates to 0..255
         frame = Frame(depth_mm=depth, color=color, K=clean.K, T_base_cam=clean.T_base_cam, timestamp=timestamp)
         return Render(frame=frame, object_id=clean.object_id, face=clean.face, clean_depth_mm=clean.depth_mm)
 
@@ -372,76 +403,92 @@ class Renderer:
         offs = (np.arange(s) + 0.5) / s - 0.5
         ox, oy = np.meshgrid(offs, offs)
         sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (s*s, 2)
-        uv = (np.stack([us, vs], axis=1)[:, None, :] + sub[None, :, :]).reshape(-1, 2).astype(float)
-        # a sub-pixel ray can only meet a box seen in its pixel's 3x3 neighbourhood (or the board)
         pad = np.pad(obj, 1, mode="edge")
-        neigh = np.stack([pad[vs + dy, us + dx] for dy in range(3) for dx in range(3)], axis=1)
-        candidates = {}
-        for k in np.unique(neigh):
-            if k < 0:
-                continue
-            px = np.flatnonzero((neigh == k).any(axis=1))
-            candidates[int(k)] = (px[:, None] * (s * s) + np.arange(s * s)[None, :]).ravel()
-        _, o2, _, c2 = self._cast(uv, K, T_base_cam, candidates=candidates)
-        c2[o2 == NO_HIT] = 0.0
-        rgb[vs, us] = c2.reshape(us.size, s * s, 3).mean(axis=1)
+
+        def shade(vs: np.ndarray, us: np.ndarray) -> np.ndarray:
+            uv = (np.stack([us, vs], axis=1)[:, None, :] + sub[None, :, :]).reshape(-1, 2).astype(float)
+            # a sub-pixel ray can only meet a box seen in its pixel's 3x3 neighbourhood
+            neigh = np.stack([pad[vs + dy, us + dx] for dy in range(3) for dx in range(3)], axis=1)
+            candidates = {}
+            for k in np.unique(neigh):
+                if k < 0:
+                    continue
+                px = np.flatnonzero((neigh == k).any(axis=1))
+                candidates[int(k)] = (px[:, None] * (s * s) + np.arange(s * s)[None, :]).ravel()
+            _, o2, _, c2 = self._cast(uv, K, T_base_cam, candidates=candidates)
+            c2[o2 == NO_HIT] = 0.0
+            return c2.reshape(us.size, s * s, 3).mean(axis=1)
+
+        half = us.size // 2
+        halves = [(vs[:half], us[:half]), (vs[half:], us[half:])]
+        rgb[vs, us] = np.concatenate(list(_POOL.map(lambda h: shade(*h), halves)))
 
     @staticmethod
-    def _noisy_depth(clean: np.ndarray, K: np.ndarray, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
-        depth = clean.astype(np.float64)
-        valid = (depth >= noise.min_depth_mm) & (depth <= noise.max_depth_mm)
-        depth[~valid] = 0.0
-        h, w = depth.shape
+    def _depth_structure(clean: np.ndarray, K: np.ndarray, noise: DepthNoise):
+        """What of the depth noise depends only on the geometry: (in range, shadowed, band, other side).
 
-        invalid = ~valid
+        ``band`` are the flat indices of pixels next to a depth step, ``other`` the depth across it.
+        """
+        depth = clean
+        valid = (depth >= noise.min_depth_mm) & (depth <= noise.max_depth_mm)
+        h, w = depth.shape
+        shadow = np.zeros((h, w), bool)
         if noise.stereo_shadow and noise.baseline_mm > 0:
             # A pixel is hidden from the right imager when a nearer pixel to its right maps further
             # left in the right image: s(u) = u - f B / z, hidden if min_{u' > u} s(u') < s(u) - 0.5.
-            u = np.arange(w, dtype=np.float64)[None, :]
-            with np.errstate(divide="ignore"):
-                s = np.where(valid, u - K[0, 0] * noise.baseline_mm / np.where(valid, depth, 1.0), np.inf)
+            u = np.arange(w, dtype=np.float32)[None, :]
+            fb = np.float32(K[0, 0] * noise.baseline_mm)
+            s = np.where(valid, u - fb / np.where(valid, depth, np.float32(1.0)), np.float32(np.inf))
             suffix_min = np.minimum.accumulate(s[:, ::-1], axis=1)[:, ::-1]
-            right_min = np.full_like(s, np.inf)
-            right_min[:, :-1] = suffix_min[:, 1:]
-            invalid |= valid & (right_min < s - 0.5)
-
+            shadow[:, :-1] = valid[:, :-1] & (suffix_min[:, 1:] < s[:, :-1] - 0.5)
         # discontinuity band: both sides of every depth step larger than discontinuity_mm
+        d = np.where(valid, depth, np.float32(0.0))
+        other = np.zeros((h, w), np.float32)
+        step_h = np.abs(d[:, 1:] - d[:, :-1]) > noise.discontinuity_mm
+        step_v = np.abs(d[1:, :] - d[:-1, :]) > noise.discontinuity_mm
+        other[:, :-1] = np.where(step_h, d[:, 1:], other[:, :-1])
+        other[:, 1:] = np.where(step_h & (other[:, 1:] == 0), d[:, :-1], other[:, 1:])
+        other[:-1, :] = np.where(step_v & (other[:-1, :] == 0), d[1:, :], other[:-1, :])
+        other[1:, :] = np.where(step_v & (other[1:, :] == 0), d[:-1, :], other[1:, :])
         band = np.zeros((h, w), bool)
-        other = np.zeros((h, w))
-        for axis in (0, 1):
-            a = depth.swapaxes(0, 1) if axis == 0 else depth
-            step = np.abs(np.diff(a, axis=1)) > noise.discontinuity_mm
-            bl = np.zeros(a.shape, bool)
-            bl[:, :-1] |= step
-            bl[:, 1:] |= step
-            nb = np.zeros(a.shape)
-            nb[:, :-1] = np.where(step, a[:, 1:], 0.0)
-            nb[:, 1:] = np.where(step & (nb[:, 1:] == 0), a[:, :-1], nb[:, 1:])
-            if axis == 0:
-                bl, nb = bl.swapaxes(0, 1), nb.swapaxes(0, 1)
-            other = np.where(bl & (other == 0), nb, other)
-            band |= bl
+        band[:, :-1] |= step_h
+        band[:, 1:] |= step_h
+        band[:-1, :] |= step_v
+        band[1:, :] |= step_v
         band &= valid
+        idx = np.flatnonzero(band)
+        return valid, shadow, idx, other.ravel()[idx]
+
+    def _noisy_depth(self, clean: CleanView, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
+        key = id(noise), noise.min_depth_mm, noise.max_depth_mm, noise.baseline_mm, noise.stereo_shadow
+        if clean.structure is None or clean.structure[0] != key:
+            clean.structure = (key, self._depth_structure(clean.depth_mm, clean.K, noise))
+        valid, shadow, band, other = clean.structure[1]
+        h, w = clean.depth_mm.shape
+        depth = np.where(valid, clean.depth_mm, np.float32(0.0))
         if noise.sigma_coeff > 0:
-            depth = depth + rng.standard_normal(depth.shape, dtype=np.float32) * noise.sigma_mm(depth)
-        r = rng.random((h, w))
+            sigma = np.float32(noise.sigma_coeff) * depth * depth
+            depth = depth + rng.standard_normal((h, w), dtype=np.float32) * sigma
+        flat = depth.reshape(-1)
+        invalid = ~valid | shadow
+        inv = invalid.reshape(-1)
+        r = rng.random(band.size, dtype=np.float32)
         if noise.flying_pixel_probability > 0:
-            fly = band & (r < noise.flying_pixel_probability) & (other > 0)
-            wgt = rng.random((h, w))
-            depth = np.where(fly, wgt * depth + (1 - wgt) * other, depth)
+            fly = (r < noise.flying_pixel_probability) & (other > 0)
+            wgt = rng.random(band.size, dtype=np.float32)[fly]
+            flat[band[fly]] = wgt * flat[band[fly]] + (1 - wgt) * other[fly]
         if noise.edge_drop_probability > 0:
-            drop = (
-                band
-                & (r >= noise.flying_pixel_probability)
-                & (r < noise.flying_pixel_probability + noise.edge_drop_probability)
+            drop = (r >= noise.flying_pixel_probability) & (
+                r < noise.flying_pixel_probability + noise.edge_drop_probability
             )
-            invalid |= drop
+            inv[band[drop]] = True
         if noise.dropout_fraction > 0:
-            invalid |= rng.random((h, w)) < noise.dropout_fraction
+            invalid |= rng.random((h, w), dtype=np.float32) < noise.dropout_fraction
         if noise.depth_unit_mm > 0:
-            depth = np.rint(depth / noise.depth_unit_mm) * noise.depth_unit_mm
+            unit = np.float32(noise.depth_unit_mm)
+            depth = np.rint(depth / unit) * unit
         depth[invalid | (depth <= 0)] = 0.0
-        return depth.astype(np.float32)
+        return depth.astype(np.float32, copy=False)
 
 
 def render_frame(scene: Scene, T_base_cam: np.ndarray, seed: int = 0, noise: DepthNoise | None = None, **kw) -> Frame:
