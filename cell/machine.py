@@ -3,7 +3,7 @@
 Each state's routine is ``states.<module>.run(ctx) -> trigger``; entering a state runs it and fires
 the trigger it returns (triggers are queued, so the machine walks a whole recipe without recursion).
 Any exception — in a routine, or an invalid trigger (``MachineError``) — is routed by ``on_exception``
-to ``Fault``. Every transition is written to the run's event log by ``after_state_change``, a
+to ``Fault``. Every transition is written to the run's event log by ``before_state_change``, a
 callback on the machine, not code in each state.
 """
 
@@ -59,7 +59,7 @@ class CellMachine:
             queued=True,
             send_event=True,
             on_exception="_on_exception",
-            after_state_change="_log_transition",
+            before_state_change="_log_transition",
         )
         for name, routine in ROUTINES.items():
             self.machine.get_state(name).add_callback("enter", self._runner(routine))

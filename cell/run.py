@@ -53,26 +53,9 @@ def _execute(
     seed: int,
     live: Callable[[str], None] | None,
 ) -> RunResult:
-    robot, camera = sim_drivers(world, loaded, seed)
-    robot.connect()
-    camera.connect()
-    store.clock = lambda: world.clock_s
+    ctx = sim_context(loaded, world, store, progress, seed)
+    robot, camera = ctx.robot, ctx.camera
     total = _planned(loaded, progress)
-
-    def event(kind: str, **data) -> None:
-        store.event(kind, **data)
-
-    ctx = RunContext(
-        robot=robot,
-        camera=camera,
-        loaded=loaded,
-        event=event,
-        save_frame=store.save_frame,
-        save_image=store.save_image,
-        progress=progress,
-    )
-    if progress.active_tool is None:
-        progress.active_tool = world.active_tool  # the cell starts with this tool mounted
 
     def checkpoint(state: str) -> None:
         write_json_atomic(store.path / "world.json", world.to_json())
@@ -90,9 +73,8 @@ def _execute(
     wall0 = time.perf_counter()
     machine = CellMachine(ctx, on_transition)
     final = machine.run()
-    if final == "Done":
-        progress.done = True
-        checkpoint("Done")
+    progress.done = final == "Done"
+    checkpoint(final)  # again, with what the final state recorded (the fault's reason)
     robot.close()
     camera.close()
     run_info = json.loads((store.path / "run.json").read_text())
@@ -116,6 +98,25 @@ def _execute(
     store.event("summary", **{k: v for k, v in summary.items() if k != "run_dir"})
     store.close()
     return RunResult(final, summary)
+
+
+def sim_context(loaded: LoadedRecipe, world: SimWorld, store: RunStore, progress: Progress, seed: int) -> RunContext:
+    """The run context over the simulated cell's drivers, connected."""
+    robot, camera = sim_drivers(world, loaded, seed)
+    robot.connect()
+    camera.connect()
+    store.clock = lambda: world.clock_s
+    if progress.active_tool is None:
+        progress.active_tool = world.active_tool  # the cell starts with this tool mounted
+    return RunContext(
+        robot=robot,
+        camera=camera,
+        loaded=loaded,
+        event=store.event,
+        save_frame=store.save_frame,
+        save_image=store.save_image,
+        progress=progress,
+    )
 
 
 def _inspect_stats(progress: Progress) -> dict:

@@ -27,6 +27,24 @@ def _dotted(loc: tuple[object, ...]) -> str:
     return out
 
 
+def _data_path(data: object, loc: tuple, kind: str = "") -> tuple:
+    """The error location as a path in the data: without the tags pydantic adds for unions.
+
+    A last part that is not in the data is kept for a missing or an extra key (that key is the point).
+    """
+    out: list = []
+    node = data
+    for i, part in enumerate(loc):
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
+            node = node[part]
+        elif i < len(loc) - 1 or kind not in ("missing", "extra_forbidden"):
+            continue  # a union tag ('pick_place') or a model name: not in the file
+        out.append(part)
+    return tuple(out)
+
+
 def load_model(path: str | Path, model: type[M]) -> M:
     """Read ``path`` and validate it as ``model``; raise :class:`RecipeError` listing every problem."""
     return _load_with_lines(path, model)[0]
@@ -55,7 +73,7 @@ def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
     except ValidationError as exc:
         problems = []
         for err in exc.errors():
-            loc = tuple(err["loc"])
+            loc = _data_path(data, tuple(err["loc"]), err["type"])
             msg = err["msg"].removeprefix("Value error, ")
             problems.append(Problem(name, line_of(lines, loc), _dotted(loc), msg))
         raise RecipeError(problems) from None

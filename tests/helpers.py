@@ -26,3 +26,30 @@ def looking_down(x: float = 0.0, y: float = 0.0, height: float = 1000.0, yaw: fl
 
 def scene_of(*boxes: Box, table_z: float = 0.0) -> Scene:
     return Scene(boxes=list(boxes), table_z=table_z, materials=dict(CLADDING))
+
+
+MINI = "tests/data/mini_panel.yaml"
+SPANDREL = "recipes/spandrel_panel.yaml"
+
+
+def sim_cell(tmp_path, recipe: str = MINI, seed: int = 3, faults: list[str] | None = None):
+    """A run context over a fresh simulated cell for ``recipe``: (ctx, world, store)."""
+    from cell.run import sim_context
+    from cell.runs import RunStore
+    from cell.sim_cell import build_sim
+    from drivers.sim.faults import FaultPlan
+    from recipes.loader import load_recipe
+    from states.context import Progress
+
+    loaded = load_recipe(recipe)
+    world = build_sim(loaded, seed, FaultPlan.parse(faults))
+    store = RunStore(tmp_path / "run", frames="none")
+    ctx = sim_context(loaded, world, store, Progress(), seed)
+    return ctx, world, store
+
+
+def events(store) -> list[dict]:
+    import json
+
+    store._events.flush()
+    return [json.loads(line) for line in (store.path / "events.jsonl").read_text().splitlines()]

@@ -34,7 +34,6 @@ class SimRobot:
         self.stopped = False
         self.outputs: dict[int, bool] = {}
         self.log: list[str] = []
-        self._grasp_xy: np.ndarray | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -82,17 +81,21 @@ class SimRobot:
         here = self.world.T_base_tcp()
         dist, angle = pose_difference(here, T)
         self.world.clock_s += SETTLE_S + max(dist / speed_mm_s, angle / ROTATION_DEG_S)
+        self._maybe_drop(here, T)
         self.world.move_flange(T @ invert(self.world.tool().T_flange_tcp))
         self.log.append(f"{kind} {np.round(p, 2).tolist()} v={speed_mm_s:g}")
-        self._maybe_drop()
 
-    def _maybe_drop(self) -> None:
+    def _maybe_drop(self, here: np.ndarray, there: np.ndarray) -> None:
+        """The ``drop_part`` fault: the part falls off halfway along a transfer move (> 100 mm)."""
         w = self.world
-        if w.attached is None or self._grasp_xy is None:
+        if w.attached is None:
             return
         fault = w.faults.pending("drop_part", w.part_number)
-        if fault is not None and np.linalg.norm(w.T_base_tcp()[:2, 3] - self._grasp_xy) > 100.0:
+        if fault is not None and np.linalg.norm(there[:2, 3] - here[:2, 3]) > 100.0:
             fault.fired = True
+            half = there.copy()
+            half[:3, 3] = (here[:3, 3] + there[:3, 3]) / 2
+            w.move_flange(half @ invert(w.tool().T_flange_tcp))
             w.drop()
 
     def tcp_pose(self) -> np.ndarray:
@@ -117,11 +120,9 @@ class SimRobot:
         tool = self.world.tool()
         if channel == tool.vacuum_output:
             if on:
-                if self.world.grip():
-                    self._grasp_xy = self.world.T_base_tcp()[:2, 3].copy()
+                self.world.grip()
             else:
                 self.world.release()
-                self._grasp_xy = None
         self.world.clock_s += 0.02
         self.log.append(f"do {channel}={int(bool(on))}")
 

@@ -1,0 +1,113 @@
+"""Each routine against the simulated cell (the sim is the fake; nothing of ours is mocked)."""
+
+import numpy as np
+import pytest
+from helpers import events, sim_cell
+
+from states import calibrate, change_tool, home, pick, place, verify
+from states.context import RoutineError
+from vision.poses import invert, pose_difference, pose_from_xyzrpy
+
+
+def test_home_moves_home_and_decides(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path)
+    ctx.robot.move_linear(pose_from_xyzrpy([1200, 300, 500, 180, 0, 45]), 300)
+    assert home.run(ctx) == "calibrate"  # never calibrated
+    assert np.allclose(ctx.robot.tcp_pose(), pose_from_xyzrpy(ctx.profile.poses.home))
+    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
+    ctx.progress.calibrated_task = 0
+    assert home.run(ctx) == "pick"
+    ctx.progress.task = 1  # the cladding task needs the other tool
+    assert home.run(ctx) == "change_tool"
+    ctx.progress.task = 2
+    assert home.run(ctx) == "finished"
+
+
+def test_calibration_finds_the_real_camera_mounting(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path)
+    nominal_error = pose_difference(ctx.T_flange_cam(), world.T_flange_cam)
+    assert nominal_error[0] > 1.0  # the sim's camera is mounted off the nominal pose
+    assert calibrate.run(ctx) == "pick"
+    dt, dr = pose_difference(ctx.T_flange_cam(), world.T_flange_cam)
+    assert dt < 0.3 and dr < 0.05
+
+
+def test_pick_chooses_the_highest_part_then_verify_grips_it(tmp_path):
+    ctx, world, store = sim_cell(tmp_path)
+    calibrate.run(ctx)
+    assert pick.run(ctx) == "verify"
+    tops = [
+        world.scene.boxes[i].top_center()[2] for i in world.parts() if world.scene.boxes[i].material == "insulation"
+    ]
+    assert ctx.chosen.material == "insulation"
+    assert ctx.chosen.center[2] == pytest.approx(max(tops), abs=1.0)
+    assert verify.run(ctx) == "place"
+    assert world.attached is not None and ctx.progress.holding == "insulation"
+    held = world.scene.boxes[world.attached]
+    # the estimate the pick was made on is within a fraction of a millimetre of the truth
+    T_est = ctx.robot.tcp_pose() @ np.array(ctx.progress.T_tcp_part)
+    assert np.linalg.norm(T_est[:2, 3] - held.top_center()[:2]) < 0.5
+    assert [e["event"] for e in events(store)].count("capture") >= 4
+
+
+def test_no_vacuum_is_retried_once_then_an_error(tmp_path):
+    ctx, world, store = sim_cell(tmp_path, faults=["no_grip=2@1"])
+    calibrate.run(ctx)
+    pick.run(ctx)
+    with pytest.raises(RoutineError, match="no vacuum on insulation after 2 attempts"):
+        verify.run(ctx)
+    assert [e["attempt"] for e in events(store) if e["event"] == "no_vacuum"] == [1, 2]
+    assert world.attached is None
+
+
+def test_one_failed_grip_is_recovered(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path, faults=["no_grip=1@1"])
+    calibrate.run(ctx)
+    pick.run(ctx)
+    assert verify.run(ctx) == "place" and world.attached is not None
+    assert ctx.progress.retries == 1
+
+
+def test_missed_detections_move_on_then_fail_clearly(tmp_path):
+    ctx, _, store = sim_cell(tmp_path, faults=["missed_detection=3@1"])
+    calibrate.run(ctx)  # the calibration capture is the first that sees no parts
+    assert pick.run(ctx) == "verify"  # two overview captures saw nothing, the third did
+    assert len([e for e in events(store) if e["event"] == "no_match"]) == 2
+    ctx2, _, _ = sim_cell(tmp_path / "b", faults=["missed_detection@1"])
+    calibrate.run(ctx2)
+    with pytest.raises(RoutineError, match="no insulation found in pickup zone 'insulation_stock' after 4"):
+        pick.run(ctx2)
+
+
+def test_place_puts_the_part_on_its_target(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path)
+    calibrate.run(ctx)
+    pick.run(ctx)
+    verify.run(ctx)
+    i = world.attached
+    assert place.run(ctx) == "inspect"
+    T = world.scene.boxes[i].T_base_box
+    target = pose_from_xyzrpy(ctx.recipe.tasks[0].targets[0])
+    assert np.linalg.norm(T[:3, 3] - target[:3, 3]) < 0.5
+    assert ctx.progress.placements[0].target == 0 and ctx.progress.holding is None
+
+
+def test_a_part_lost_on_the_way_is_an_error(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path, faults=["drop_part@1"])
+    calibrate.run(ctx)
+    pick.run(ctx)
+    verify.run(ctx)
+    with pytest.raises(RoutineError, match="lost on the way"):
+        place.run(ctx)
+    assert world.attached is None and ctx.progress.placements == []
+
+
+def test_tool_change_swaps_tool_and_tcp(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path)
+    ctx.progress.task = 1
+    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
+    ctx.progress.calibrated_task = 1
+    assert change_tool.run(ctx) == "pick"
+    assert world.active_tool == "cladding_tool" == ctx.progress.active_tool
+    T_tcp_cam_true = invert(world.tool().T_flange_tcp) @ world.T_flange_cam
+    assert np.allclose(ctx.T_tcp_cam(), T_tcp_cam_true)
