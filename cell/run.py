@@ -51,7 +51,7 @@ def _execute(
     world: SimWorld,
     progress: Progress,
     seed: int,
-    live: Callable[[str], None] | None,
+    live: Callable[[str, bool], None] | None,
 ) -> RunResult:
     ctx = sim_context(loaded, world, store, progress, seed)
     robot, camera = ctx.robot, ctx.camera
@@ -65,9 +65,12 @@ def _execute(
         store.transition(t)
         checkpoint(t["state"])
         if live is not None:
+            placed = len(progress.placements)
+            planned = max(total, _planned(loaded, progress))
             live(
-                f"{t['state']:<10} part {len(progress.placements) + (1 if t['state'] not in ('Done',) else 0)} "
-                f"of {max(total, _planned(loaded, progress))}  sim {world.clock_s:7.1f} s"
+                f"{t['state']:<10} part {min(placed + 1, planned)} of {planned}  placed {placed}"
+                f"  sim {world.clock_s:6.0f} s",
+                t["state"] in ("Inspect", "Done", "Fault"),
             )
 
     wall0 = time.perf_counter()
@@ -138,7 +141,7 @@ def run_recipe(
     faults: list[str] | None = None,
     runs_root: str | Path = "runs",
     frames: str = "decisions",
-    live: Callable[[str], None] | None = None,
+    live: Callable[[str, bool], None] | None = None,
 ) -> RunResult:
     """Run a recipe from the start; in the sim when ``sim``."""
     loaded = load_recipe(recipe_path)
@@ -165,7 +168,7 @@ def run_recipe(
     return _execute(loaded, store, world, Progress(), seed, live)
 
 
-def resume_run(run_dir: str | Path, live: Callable[[str], None] | None = None) -> RunResult:
+def resume_run(run_dir: str | Path, live: Callable[[str, bool], None] | None = None) -> RunResult:
     """Continue a run that stopped in Fault, from its checkpoint (in the sim: in its saved world).
 
     Injected faults do not fire again: the resumed run is the recovery.
@@ -192,15 +195,15 @@ def resume_run(run_dir: str | Path, live: Callable[[str], None] | None = None) -
     return _execute(loaded, store, world, progress, int(info.get("seed", 0)) + 7919, live)
 
 
-def live_line() -> Callable[[str], None]:
-    """A one-line live progress display on a terminal (stderr)."""
+def live_line() -> Callable[[str, bool], None]:
+    """Live progress on stderr: one line rewritten in place on a terminal, else a line per part placed."""
     tty = sys.stderr.isatty()
 
-    def show(text: str) -> None:
+    def show(text: str, milestone: bool) -> None:
         if tty:
-            sys.stderr.write("\r" + text.ljust(60))
+            sys.stderr.write("\r" + text.ljust(72))
             sys.stderr.flush()
-        else:
+        elif milestone:
             sys.stderr.write(text + "\n")
 
     return show
