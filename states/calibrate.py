@@ -7,6 +7,9 @@ from vision.calibration import BoardSpec, calibrate_single_shot
 from vision.errors import CalibrationError
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 
+MAX_OFF_NOMINAL_MM = 15.0
+MAX_OFF_NOMINAL_DEG = 5.0
+
 
 def run(ctx: RunContext) -> str:
     board = ctx.profile.chessboard
@@ -29,6 +32,17 @@ def run(ctx: RunContext) -> str:
             f"(limits {ctx.profile.calibration_max_rms_mm} mm, {limit_px} px); "
             "is the chessboard where the profile says, and flat?"
         )
+    # a single shot cannot see a wrong board pose in its residual; a mounting far from the nominal
+    # one (a knocked camera, a moved board, the wrong profile) can be seen, and is refused
+    nominal = ctx.nominal_T_tcp_cam()
+    if nominal is not None:
+        moved_mm, turned_deg = pose_difference(nominal, result.T_tcp_cam)
+        if moved_mm > MAX_OFF_NOMINAL_MM or turned_deg > MAX_OFF_NOMINAL_DEG:
+            raise CalibrationError(
+                f"calibration puts the camera {moved_mm:.1f} mm and {turned_deg:.1f} deg from its nominal mounting "
+                f"(limits {MAX_OFF_NOMINAL_MM} mm, {MAX_OFF_NOMINAL_DEG} deg): is the chessboard where the profile "
+                "says, or has the camera been knocked?"
+            )
     before = ctx.T_tcp_cam()
     ctx.progress.T_flange_cam = (ctx.T_flange_tcp() @ result.T_tcp_cam).tolist()
     ctx.progress.calibrated_picks = n

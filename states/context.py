@@ -139,10 +139,21 @@ class RunContext:
         """The camera on the flange: calibrated if it has been, else the profile's nominal mounting."""
         if self.progress.T_flange_cam is not None:
             return np.array(self.progress.T_flange_cam)
+        nominal = self._nominal_T_flange_cam()
+        if nominal is None:
+            raise RoutineError("the camera has no mounting: calibrate first or give camera.T_tcp_cam")
+        return nominal
+
+    def _nominal_T_flange_cam(self) -> np.ndarray | None:
         cam = self.profile.camera
         if cam.T_tcp_cam is None:
-            raise RoutineError("the camera has no mounting: calibrate first or give camera.T_tcp_cam")
+            return None
         return self.T_flange_tcp(cam.tool) @ pose_from_xyzrpy(cam.T_tcp_cam)
+
+    def nominal_T_tcp_cam(self) -> np.ndarray | None:
+        """The profile's nominal camera mounting for the tool in use, if it gives one."""
+        nominal = self._nominal_T_flange_cam()
+        return None if nominal is None else invert(self.T_flange_tcp()) @ nominal
 
     def T_tcp_cam(self) -> np.ndarray:
         return invert(self.T_flange_tcp()) @ self.T_flange_cam()

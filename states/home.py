@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from recipes.schema import PickPlaceTask
-from states.context import RunContext
+from states.context import RowState, RunContext
 from states.targets import allowed_materials
 from vision.poses import pose_from_xyzrpy
 
@@ -27,18 +27,12 @@ def _next_open_task(ctx: RunContext) -> PickPlaceTask | None:
     materials = {m.name: m for m in ctx.loaded.materials}
     while (task := ctx.task()) is not None:
         placed = sum(1 for x in p.placements if x.task == p.task)
-        state = p.rows.setdefault(p.task, _new_row()) if task.fill_rows else None
+        state = p.rows.setdefault(p.task, RowState()) if task.fill_rows else None
         if allowed_materials(task, placed, state, materials):
             return task
         ctx.event("task_done", task=p.task, placed=placed)
         p.task += 1
     return None
-
-
-def _new_row():
-    from states.context import RowState
-
-    return RowState()
 
 
 def run(ctx: RunContext) -> str:

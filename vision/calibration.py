@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vision.camera import intersect_rays_with_plane, rays_for_pixels
+from vision.camera import fit_plane, intersect_rays_with_plane, rays_for_pixels
 from vision.errors import CalibrationError, NoValidDepth
 from vision.frame import Frame
 from vision.poses import (
@@ -286,39 +286,6 @@ def corners_cam_from_pnp(
 ) -> np.ndarray:
     """Corner positions (N, 3) in the camera frame, mm, through the PnP board pose."""
     return transform_points(board_pose_from_corners(corners_px, board, K, dist), board.corners_board())
-
-
-def fit_plane(points: np.ndarray, n_iter: int = 10, k_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
-    """Robust least-squares plane through points (N, 3), mm.
-
-    Total least squares (SVD), refitted on the points within ``k_sigma`` robust standard deviations
-    (1.4826 x the median absolute deviation of the residuals) until the inlier set settles, so
-    flying pixels and other outliers do not tilt the plane.
-
-    Returns
-    -------
-    (point, normal)
-        A point on the plane (3,) (the inliers' centroid) and the unit normal (3,), oriented toward the
-        origin (the camera centre for camera-frame points).
-    """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    inliers = np.ones(len(p), bool)
-    centre, normal = p.mean(axis=0), np.array([0.0, 0.0, 1.0])
-    for _ in range(n_iter):
-        if inliers.sum() < 3:
-            raise NoValidDepth(f"too few points near a plane to fit one ({int(inliers.sum())})")
-        q = p[inliers]
-        centre = q.mean(axis=0)
-        normal = np.linalg.svd(q - centre, full_matrices=False)[2][2]
-        r = (p - centre) @ normal
-        scale = 1.4826 * np.median(np.abs(r[inliers] - np.median(r[inliers])))
-        new = np.abs(r) <= max(k_sigma * scale, 1e-6)
-        if np.array_equal(new, inliers):
-            break
-        inliers = new
-    if normal @ centre > 0:
-        normal = -normal
-    return centre, normal
 
 
 def board_region_mask(corners_px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vision.errors import NoValidDepth
 from vision.poses import invert, transform_points
 
 #: Colour-stream intrinsics of a D435 at 1280x720 (typical factory values, no distortion).
@@ -125,3 +126,36 @@ def intersect_rays_with_plane(
         s = (np.asarray(plane_point_cam, dtype=float) @ n) / denom
     s = np.where(np.abs(denom) < 1e-12, np.nan, s)
     return rays_cam * s[..., None]
+
+
+def fit_plane(points: np.ndarray, n_iter: int = 10, k_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Robust least-squares plane through points (N, 3), mm.
+
+    Total least squares (SVD), refitted on the points within ``k_sigma`` robust standard deviations
+    (1.4826 x the median absolute deviation of the residuals) until the inlier set settles, so
+    flying pixels and other outliers do not tilt the plane.
+
+    Returns
+    -------
+    (point, normal)
+        A point on the plane (3,) (the inliers' centroid) and the unit normal (3,), oriented toward the
+        origin (the camera centre for camera-frame points).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    inliers = np.ones(len(p), bool)
+    centre, normal = p.mean(axis=0), np.array([0.0, 0.0, 1.0])
+    for _ in range(n_iter):
+        if inliers.sum() < 3:
+            raise NoValidDepth(f"too few points near a plane to fit one ({int(inliers.sum())})")
+        q = p[inliers]
+        centre = q.mean(axis=0)
+        normal = np.linalg.svd(q - centre, full_matrices=False)[2][2]
+        r = (p - centre) @ normal
+        scale = 1.4826 * np.median(np.abs(r[inliers] - np.median(r[inliers])))
+        new = np.abs(r) <= max(k_sigma * scale, 1e-6)
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    if normal @ centre > 0:
+        normal = -normal
+    return centre, normal

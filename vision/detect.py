@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from scipy.signal import find_peaks
 
-from vision.camera import D435_BASELINE_MM, base_height_map, rays_for_pixels
+from vision.camera import D435_BASELINE_MM, base_height_map, fit_plane, rays_for_pixels
 from vision.frame import Frame
 from vision.materials import Material, match_material
 from vision.poses import transform_points, wrap_axis_angle_deg
@@ -281,7 +281,7 @@ class _Detector:
         vs = vs + sl[0].start
         us = us + sl[1].start
         pts = rays_for_pixels(self.K_h, np.stack([us, vs], 1).astype(float)) * self.depth_h[vs, us, None]
-        n_cam, c_cam = _fit_plane(pts)
+        c_cam, n_cam = fit_plane(pts, n_iter=3)
 
         corners_full = quad_h * 2.0
         edges = []
@@ -538,24 +538,6 @@ def _quadrilateral(contour: np.ndarray) -> np.ndarray | None:
     if len(approx) == 4:
         return approx[:, 0, :].astype(np.float64)
     return None
-
-
-def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Robust plane through points (N, 3): unit normal (pointing to the camera) and a point on it."""
-    keep = np.ones(len(points), bool)
-    for _ in range(3):
-        c = points[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(points[keep] - c, full_matrices=False)
-        n = vt[2]
-        r = (points - c) @ n
-        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-6
-        new_keep = np.abs(r) < 3.0 * s
-        if new_keep.sum() < 10 or np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
-    if n[2] > 0:
-        n = -n
-    return n, c
 
 
 def _fit_rectangle(edges: list[np.ndarray]):

@@ -8,7 +8,7 @@ Written on the command line as ``--fault NAME[=VALUE][@N]`` (repeatable). ``@N``
 - ``drop_part[@N]``: part N drops from the gripper on its way to the assembly;
 - ``robot_disconnect[@N]``: the connection to the robot drops at motion N (default 10).
 
-A fault fires once; a run resumed from its checkpoint starts without the faults that already fired.
+A fault fires once. A run resumed from its checkpoint is the recovery: no injected fault fires in it.
 """
 
 from __future__ import annotations

@@ -11,7 +11,6 @@ position and yaw, so a sloppy pick gives a sloppy place.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -244,14 +243,6 @@ class SimWorld:
             releases=[Release(r["part"], np.array(r["T"]), r["time_s"]) for r in d["releases"]],
             faults=FaultPlan.from_json(d["faults"]),
         )
-
-    def save(self, path) -> None:
-        tmp = f"{path}.tmp"
-        with open(tmp, "w") as fh:
-            json.dump(self.to_json(), fh)
-        import os
-
-        os.replace(tmp, path)
 
 
 def _footprint(x, y, yaw_deg, length, width):

@@ -6,6 +6,7 @@ from helpers import events, sim_cell
 
 from states import calibrate, change_tool, home, pick, place, verify
 from states.context import RoutineError
+from vision.errors import CalibrationError
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 
 
@@ -111,3 +112,12 @@ def test_tool_change_swaps_tool_and_tcp(tmp_path):
     assert world.active_tool == "cladding_tool" == ctx.progress.active_tool
     T_tcp_cam_true = invert(world.tool().T_flange_tcp) @ world.T_flange_cam
     assert np.allclose(ctx.T_tcp_cam(), T_tcp_cam_true)
+
+
+def test_calibration_against_a_board_that_is_not_where_the_profile_says_is_refused(tmp_path):
+    ctx, _, _ = sim_cell(tmp_path)
+    x, y, z, r, p, yaw = ctx.profile.chessboard.pose
+    ctx.profile.chessboard.pose = (x + 40.0, y, z, r, p, yaw)  # the board was moved 40 mm
+    with pytest.raises(CalibrationError, match="from its nominal mounting"):
+        calibrate.run(ctx)
+    assert ctx.progress.T_flange_cam is None

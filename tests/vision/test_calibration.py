@@ -23,12 +23,11 @@ from vision.calibration import (
     calibrate_single_shot,
     check_motions,
     find_chessboard,
-    fit_plane,
     load_calibration,
     save_calibration,
     solve_hand_eye,
 )
-from vision.camera import project_from_base
+from vision.camera import fit_plane, project_from_base
 from vision.errors import CalibrationError, NoValidDepth
 from vision.frame import Frame
 from vision.poses import invert, make_pose, pose_difference, pose_from_xyzrpy, pose_to_xyzrpy
