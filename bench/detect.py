@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 import time
 
+from _common import MATERIALS, SIZES, looking_down  # first: it limits numpy to one thread
 import numpy as np
-from _common import MATERIALS, SIZES, looking_down
 
 from drivers.sim.layout import random_pickup_scene
 from drivers.sim.render import Renderer

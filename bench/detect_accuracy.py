@@ -15,8 +15,8 @@ import argparse
 import json
 import time
 
+from _common import MATERIALS, SIZES, looking_down  # first: it limits numpy to one thread
 import numpy as np
-from _common import MATERIALS, SIZES, looking_down
 
 from drivers.sim.layout import random_pickup_scene, visible_parts
 from drivers.sim.render import Renderer
