@@ -206,14 +206,14 @@ class _Detector:
                 x0, y0, w, h = stats[lab, :4]
                 sl = (slice(y0, y0 + h), slice(x0, x0 + w))
                 comp = labels[sl] == lab
-                zc = zf[sl][comp]
-                top = float(np.percentile(zc, 95))  # comp holds finite heights only
+                zroi = zf[sl]
+                zc = zroi[comp]
+                top = float(np.percentile(zc[::3], 95))  # comp holds finite heights only
                 # the layer: the pixels near the top height; take its own median as the layer height
-                in_layer = np.abs(zf[sl] - top) < self.tol * 1.5
-                in_layer &= comp
-                layer_z = float(np.median(zf[sl][in_layer])) if in_layer.any() else top
-                face = comp & (np.abs(zf[sl] - layer_z) < self.tol)
-                rest = comp & ~face & (zf[sl] < layer_z - self.tol)
+                near = zc[np.abs(zc - top) < self.tol * 1.5]
+                layer_z = float(np.median(near[::3])) if near.size else top
+                face = comp & (np.abs(zroi - layer_z) < self.tol)
+                rest = comp & ~face & (zroi < layer_z - self.tol)
                 next_remaining[sl] |= rest.astype(np.uint8)
                 faces.append((sl, face, layer_z))
             for sl, face, layer_z in faces:
@@ -275,23 +275,17 @@ class _Detector:
         if vs.size < 30:
             result.rejections.append(Rejection("too few depth points on the top face", contour_full))
             return
-        if vs.size > 1500:
-            pick = np.linspace(0, vs.size - 1, 1500).astype(int)
+        if vs.size > 500:
+            pick = np.linspace(0, vs.size - 1, 500).astype(int)
             vs, us = vs[pick], us[pick]
         vs = vs + sl[0].start
         us = us + sl[1].start
         pts = rays_for_pixels(self.K_h, np.stack([us, vs], 1).astype(float)) * self.depth_h[vs, us, None]
-        c_cam, n_cam = fit_plane(pts, n_iter=3)
+        c_cam, n_cam = fit_plane(pts, n_iter=2)
 
         corners_full = quad_h * 2.0
-        edges = []
-        refined = 0
-        for k in range(4):
-            a, b = corners_full[k], corners_full[(k + 1) % 4]
-            uv, ok = self._edge_points(a, b, corners_full.mean(axis=0), layer_z)
-            if ok:
-                refined += 1
-            edges.append(uv)
+        edges, from_colour = self._edge_points(corners_full, layer_z)
+        refined = sum(from_colour)
         # edge pixels -> rays -> top-face plane -> base frame
         edges_base = []
         for uv in edges:
@@ -352,32 +346,44 @@ class _Detector:
         )
 
     # -- sub-pixel edges --------------------------------------------------------------------------
-    def _edge_points(self, a: np.ndarray, b: np.ndarray, inside: np.ndarray, layer_z: float) -> tuple[np.ndarray, bool]:
-        """Sub-pixel colour-edge points along the coarse edge a -> b (full-resolution pixels).
+    def _edge_points(self, corners: np.ndarray, layer_z: float) -> tuple[list[np.ndarray], list[bool]]:
+        """Sub-pixel colour-edge points along the four coarse edges of a quadrilateral (full resolution).
 
-        Returns the points (M, 2) and whether they come from the colour edge (True) or, when the
-        colour shows no clear step there (a part on a part of the same colour), from the full-
-        resolution depth step (False).
+        For each edge ``corners[k] -> corners[k + 1]``: the points (M, 2) and whether they come from the
+        colour edge (True) or, when the colour shows no clear step there (a part on a part of the same
+        colour), from the full-resolution depth step (False). The four edges are profiled together.
         """
-        d = b - a
-        length = float(np.hypot(*d))
-        t_dir = d / length
-        normal = np.array([-t_dir[1], t_dir[0]])
-        if np.dot(inside - (a + b) / 2, normal) > 0:
-            normal = -normal  # outward
-        n_samples = int(np.clip(length / 3.0, 8, 120))
-        ts = np.linspace(0.12, 0.88, n_samples) * length
+        inside = corners.mean(axis=0)
         r = self.p.edge_search_px
         step = 0.5
         # the outline of the half-resolution mask runs through its boundary pixels' centres, and the
         # depth band erodes it: the true edge lies about 2.5 px further out on average
         shift = 2.5
         offs = np.arange(shift - r, shift + r + step / 2, step)
-        base = a[None, :] + ts[:, None] * t_dir[None, :]
-        grid = base[:, None, :] + offs[None, :, None] * normal[None, None, :]
-        mapx = grid[..., 0].astype(np.float32)
-        mapy = grid[..., 1].astype(np.float32)
-        prof = cv2.remap(self.gray, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        bases, normals, counts = [], [], []
+        for k in range(4):
+            a, b = corners[k], corners[(k + 1) % 4]
+            d = b - a
+            length = float(np.hypot(*d))
+            t_dir = d / length
+            normal = np.array([-t_dir[1], t_dir[0]])
+            if np.dot(inside - (a + b) / 2, normal) > 0:
+                normal = -normal  # outward
+            n_samples = int(np.clip(length / 4.0, 8, 100))
+            ts = np.linspace(0.12, 0.88, n_samples) * length
+            bases.append(a[None, :] + ts[:, None] * t_dir[None, :])
+            normals.append(np.broadcast_to(normal, (n_samples, 2)))
+            counts.append(n_samples)
+        base = np.concatenate(bases)
+        nrm = np.concatenate(normals)
+        grid = base[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+        prof = cv2.remap(
+            self.gray,
+            grid[..., 0].astype(np.float32),
+            grid[..., 1].astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         gs = (prof[:, 2:] - prof[:, :-2]) / (2 * step)  # signed intensity change per pixel, outward
         g = np.abs(gs)
         g_offs = offs[1:-1]
@@ -385,20 +391,28 @@ class _Detector:
         k = np.argmax(g * w[None, :], axis=1)
         rows = np.arange(len(k))
         peak = g[rows, k]
-        # gradient noise, from the samples just inside the face (flat there)
-        inner = prof[:, : max(3, int(np.searchsorted(offs, 0.0)))]
-        noise = 1.4826 * np.median(np.abs(np.diff(inner, axis=1))) / step + 1e-3
-        strong = peak > max(4.0, 6.0 * noise)
         # centroid of the gradient of the peak's sign around the peak (unbiased for a symmetric
         # blur; the opposite step of a dark side face next to the edge does not pull it)
         signed = gs * np.sign(gs[rows, k])[:, None]
         win = np.abs(g_offs[None, :] - g_offs[k][:, None]) <= 1.5
         wts = np.where(win, np.clip(signed - 0.25 * peak[:, None], 0.0, None), 0.0)
         s_edge = (wts * g_offs[None, :]).sum(axis=1) / np.maximum(wts.sum(axis=1), 1e-9)
-        if strong.sum() >= max(5, n_samples // 3):
-            pts = base[strong] + s_edge[strong, None] * normal[None, :]
-            return pts, True
-        return self._depth_edge_points(grid, offs, base, normal, layer_z), False
+        # gradient noise, from the samples just inside the face (flat there)
+        inner = np.abs(np.diff(prof[:, : max(3, int(np.searchsorted(offs, 0.0)))], axis=1))
+        out, colour = [], []
+        start = 0
+        for n in counts:
+            sl = slice(start, start + n)
+            start += n
+            noise = 1.4826 * float(np.median(inner[sl])) / step + 1e-3
+            strong = peak[sl] > max(4.0, 6.0 * noise)
+            if strong.sum() >= max(5, n // 3):
+                out.append(base[sl][strong] + s_edge[sl][strong, None] * nrm[sl][strong])
+                colour.append(True)
+            else:
+                out.append(self._depth_edge_points(grid[sl], offs, base[sl], nrm[sl][0], layer_z))
+                colour.append(False)
+        return out, colour
 
     def _depth_edge_points(self, grid, offs, base, normal, layer_z: float) -> np.ndarray:
         """Edge points from where the full-resolution height leaves the layer, along each profile."""
@@ -433,7 +447,11 @@ class _Detector:
         ch = corners_px / 2.0  # half-resolution pixels
         centre = ch.mean(axis=0)
         hh, wh = self.depth_h.shape
-        pad = 40
+        # how far beside the part to look: past the stereo shadow a raised part casts
+        z_table_cam = depth_top + (layer_z - self.table_z)
+        shadow_px = self.K[0, 0] * self.p.stereo_baseline_mm * (1.0 / depth_top - 1.0 / max(z_table_cam, depth_top + 1))
+        outer = (3.0 * shadow_px + 12.0) / 2.0
+        pad = int(np.ceil(outer)) + 4
         x0 = int(max(0, np.floor(ch[:, 0].min()) - pad))
         y0 = int(max(0, np.floor(ch[:, 1].min()) - pad))
         x1 = int(min(wh, np.ceil(ch[:, 0].max()) + pad + 1))
@@ -448,21 +466,18 @@ class _Detector:
             cv2.fillConvexPoly(mk, np.round((poly - off) * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
             return mk > 0
 
+        # grow each side outward by a distance: move the corners along their (scaled) bisectors
+        e_prev = ch - np.roll(ch, 1, axis=0)
+        e_next = np.roll(ch, -1, axis=0) - ch
+        n_prev = np.stack([e_prev[:, 1], -e_prev[:, 0]], 1) / np.linalg.norm(e_prev, axis=1)[:, None]
+        n_next = np.stack([e_next[:, 1], -e_next[:, 0]], 1) / np.linalg.norm(e_next, axis=1)[:, None]
+        flip = np.where(np.sum(n_prev * (ch - centre), axis=1) < 0, -1.0, 1.0)[:, None]
+        n_prev, n_next = n_prev * flip, n_next * flip
+        bis = n_prev + n_next
+        bis /= np.maximum(np.sum(bis * n_prev, axis=1), 1e-6)[:, None]
+
         def grown(dist_px: float) -> np.ndarray:
-            v = ch - centre
-            # grow each side outward by dist: move corners along the bisector directions
-            out = []
-            for i in range(4):
-                e1 = ch[i] - ch[i - 1]
-                e2 = ch[(i + 1) % 4] - ch[i]
-                n1 = np.array([e1[1], -e1[0]]) / np.linalg.norm(e1)
-                n2 = np.array([e2[1], -e2[0]]) / np.linalg.norm(e2)
-                if np.dot(n1, v[i]) < 0:
-                    n1, n2 = -n1, -n2
-                bis = n1 + n2
-                bis /= max(np.dot(bis, n1), 1e-6)
-                out.append(ch[i] + bis * dist_px)
-            return np.array(out)
+            return ch + bis * dist_px
 
         # interior: valid depth at the layer height
         interior = poly_mask(grown(-2.0))
@@ -478,9 +493,6 @@ class _Detector:
         if ring.any() and higher[ring].mean() > 0.03:
             return "touches something higher (may be partly hidden)", []
         # a large region without depth next to a side
-        z_table_cam = depth_top + (layer_z - self.table_z)
-        shadow_px = self.K[0, 0] * self.p.stereo_baseline_mm * (1.0 / depth_top - 1.0 / max(z_table_cam, depth_top + 1))
-        outer = (3.0 * shadow_px + 12.0) / 2.0
         g_in = grown(1.0)
         g_out = grown(outer)
         steps = []
