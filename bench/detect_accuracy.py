@@ -18,7 +18,7 @@ import time
 from _common import MATERIALS, SIZES, looking_down  # first: it limits numpy to one thread
 import numpy as np
 
-from drivers.sim.layout import random_pickup_scene, visible_parts
+from drivers.sim.layout import random_pickup_scene, score_detections, visible_parts
 from drivers.sim.render import Renderer
 from vision.detect import detect_materials
 from vision.poses import axis_angle_difference_deg
@@ -40,22 +40,15 @@ def main(seeds: int) -> dict:
         render = renderer.render(looking_down(0, 0, 1000), seed=seed)
         dets = detect_materials(render.frame, MATERIALS).detections
         truth = visible_parts(scene, render)
-        used = set()
-        for d in dets:
-            best = min(truth, key=lambda p: np.linalg.norm(p.center[:2] - d.center[:2]))
-            err = float(np.linalg.norm(best.center - d.center))
-            if err > 10 or best.material != d.material or best.index in used:
-                fp += 1
-                continue
-            used.add(best.index)
-            if best.fully_visible:
-                over_c.append(err)
-                over_y.append(axis_angle_difference_deg(best.yaw_deg, d.yaw_deg))
+        score = score_detections(truth, dets)
+        fp += score.false_positives
+        over_c += score.centre_errors_mm
+        over_y += score.yaw_errors_deg
         for p in truth:
             if not p.fully_visible:
                 continue
             visible += 1
-            found += p.index in used
+            found += p.index in score.matched
             # verification: camera 450 mm above the top face, x axis along the long axis
             cam = looking_down(p.center[0], p.center[1], p.center[2] + 450.0, p.yaw_deg)
             estimates = []

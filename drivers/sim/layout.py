@@ -15,7 +15,13 @@ import numpy as np
 from drivers.sim.render import TOP_FACE, Render
 from drivers.sim.scene import Box, Chessboard, Scene, material_color
 from vision.camera import project
-from vision.poses import invert, pose_from_xyzrpy, transform_points, wrap_axis_angle_deg
+from vision.poses import (
+    axis_angle_difference_deg,
+    invert,
+    pose_from_xyzrpy,
+    transform_points,
+    wrap_axis_angle_deg,
+)
 
 
 def _footprint(x: float, y: float, yaw_deg: float, length: float, width: float, grow: float = 0.0):
@@ -178,3 +184,33 @@ def visible_parts(scene: Scene, render: Render, samples: int = 24, margin_px: fl
         yaw = float(wrap_axis_angle_deg(np.degrees(np.arctan2(box.T_base_box[1, 0], box.T_base_box[0, 0]))))
         out.append(PartTruth(i, box.material, box.top_center(), yaw, float(seen.mean()), in_view))
     return out
+
+
+@dataclass
+class DetectionScore:
+    """Detections scored against the sim's truth of one view."""
+
+    found: int  # fully visible parts that were detected
+    fully_visible: int
+    false_positives: int  # detections of no part, of the wrong material, or of a part twice
+    centre_errors_mm: list[float]  # of the fully visible parts found (top-face centre, 3D)
+    yaw_errors_deg: list[float]
+    matched: dict[int, object]  # part index -> its detection
+
+
+def score_detections(truth: list[PartTruth], detections, max_error_mm: float = 10.0) -> DetectionScore:
+    """Match each detection (``center``, ``material``, ``yaw_deg``) to the nearest part of ``truth``."""
+    matched: dict[int, object] = {}
+    fp, cerr, yerr = 0, [], []
+    for d in detections:
+        best = min(truth, key=lambda p: float(np.linalg.norm(p.center[:2] - d.center[:2])))
+        err = float(np.linalg.norm(best.center - d.center))
+        if err > max_error_mm or best.material != d.material or best.index in matched:
+            fp += 1
+            continue
+        matched[best.index] = d
+        if best.fully_visible:
+            cerr.append(err)
+            yerr.append(float(axis_angle_difference_deg(best.yaw_deg, d.yaw_deg)))
+    visible = [p.index for p in truth if p.fully_visible]
+    return DetectionScore(sum(i in matched for i in visible), len(visible), fp, cerr, yerr, matched)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from helpers import CLADDING, box, looking_down, scene_of
 
-from drivers.sim.layout import random_pickup_scene, visible_parts
+from drivers.sim.layout import random_pickup_scene, score_detections, visible_parts
 from drivers.sim.render import DepthNoise, Renderer
 from vision.detect import DetectionParams, detect_materials
 from vision.errors import NoValidDepth
@@ -13,34 +13,16 @@ from vision.materials import Material
 from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy
 
 
-def score(scene, render, detections):
-    """(found, fully visible, false positives, centre errors, yaw errors) against the sim's truth."""
-    truth = visible_parts(scene, render)
-    used, fp, cerr, yerr = set(), 0, [], []
-    for d in detections:
-        best = min(truth, key=lambda p: np.linalg.norm(p.center[:2] - d.center[:2]))
-        err = float(np.linalg.norm(best.center - d.center))
-        if err > 10 or best.material != d.material or best.index in used:
-            fp += 1
-            continue
-        used.add(best.index)
-        if best.fully_visible:
-            cerr.append(err)
-            yerr.append(axis_angle_difference_deg(best.yaw_deg, d.yaw_deg))
-    visible = [p.index for p in truth if p.fully_visible]
-    return len(set(visible) & used), len(visible), fp, cerr, yerr
-
-
 @pytest.mark.parametrize("seed", [8, 11])
 def test_overview_from_1000_mm_finds_every_visible_part(cladding, seed):
     scene = random_pickup_scene(CLADDING, 10, seed)
     render = Renderer(scene).render(looking_down(height=1000), seed=seed)
     result = detect_materials(render.frame, cladding)
-    found, visible, fp, cerr, yerr = score(scene, render, result.detections)
-    assert visible >= 6
-    assert found == visible
-    assert fp == 0
-    assert np.mean(cerr) <= 2.0 and np.mean(yerr) <= 0.5
+    sc = score_detections(visible_parts(scene, render), result.detections)
+    assert sc.fully_visible >= 6
+    assert sc.found == sc.fully_visible
+    assert sc.false_positives == 0
+    assert np.mean(sc.centre_errors_mm) <= 2.0 and np.mean(sc.yaw_errors_deg) <= 0.5
     zs = [d.center[2] for d in result.detections]
     assert zs == sorted(zs, reverse=True)
 
