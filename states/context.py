@@ -16,6 +16,7 @@ import numpy as np
 from drivers.protocols import Camera, Robot
 from recipes.loader import LoadedRecipe
 from recipes.schema import PickPlaceTask, ToolSpec
+from vision.calibration import load_calibration
 from vision.detect import Detection
 from vision.errors import CellError
 from vision.frame import Frame
@@ -111,6 +112,7 @@ class RunContext:
     chosen: Detection | None = None
     verify_failures: int = 0
     error: BaseException | None = None
+    _calibration_file: np.ndarray | None = None  # T_tcp_cam read from the profile's calibration file
 
     # -- structure --------------------------------------------------------------------------------
     @property
@@ -145,7 +147,17 @@ class RunContext:
         return nominal
 
     def _nominal_T_flange_cam(self) -> np.ndarray | None:
+        """The mounting the profile gives: its calibration file if it names one, else ``T_tcp_cam``.
+
+        A calibration file made for another camera or tool is refused (``CalibrationError``).
+        """
         cam = self.profile.camera
+        if cam.calibration is not None:
+            if self._calibration_file is None:
+                path = (self.loaded.profile_path.parent / cam.calibration).resolve()
+                serial = cam.serial or self.camera.serial
+                self._calibration_file = load_calibration(path, camera_serial=serial, tool=cam.tool).T_tcp_cam
+            return self.T_flange_tcp(cam.tool) @ self._calibration_file
         if cam.T_tcp_cam is None:
             return None
         return self.T_flange_tcp(cam.tool) @ pose_from_xyzrpy(cam.T_tcp_cam)

@@ -121,3 +121,24 @@ def test_calibration_against_a_board_that_is_not_where_the_profile_says_is_refus
     with pytest.raises(CalibrationError, match="from its nominal mounting"):
         calibrate.run(ctx)
     assert ctx.progress.T_flange_cam is None
+
+
+def test_the_profile_can_point_to_a_calibration_file_for_this_camera_only(tmp_path):
+    from vision.calibration import SingleShotCalibration, save_calibration
+
+    ctx, world, _ = sim_cell(tmp_path)
+    T_tcp_cam = invert(ctx.T_flange_tcp("cladding_tool")) @ world.T_flange_cam
+    result = SingleShotCalibration(T_tcp_cam, np.eye(4), 0.01, 0.02, 54, "pnp")
+    good = save_calibration(
+        tmp_path / "cal.json", result, camera_serial=ctx.camera.serial, tool="cladding_tool", date="2026-12-14T09:00:00"
+    )
+    ctx.profile.camera.calibration = str(good)
+    ctx.profile.camera.T_tcp_cam = None
+    assert pose_difference(ctx.T_flange_cam(), world.T_flange_cam)[0] < 1e-9
+    other, _, _ = sim_cell(tmp_path / "b")
+    save_calibration(
+        tmp_path / "other.json", result, camera_serial="123456789012", tool="cladding_tool", date="2026-12-14T09:00:00"
+    )
+    other.profile.camera.calibration = str(tmp_path / "other.json")
+    with pytest.raises(CalibrationError, match="123456789012"):
+        other.T_flange_cam()
