@@ -142,19 +142,21 @@ def fit_plane(points: np.ndarray, n_iter: int = 10, k_sigma: float = 3.0) -> tup
         origin (the camera centre for camera-frame points).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 3:
+        raise NoValidDepth(f"too few points to fit a plane ({len(p)})")
     inliers = np.ones(len(p), bool)
     centre, normal = p.mean(axis=0), np.array([0.0, 0.0, 1.0])
     for _ in range(n_iter):
-        if inliers.sum() < 3:
-            raise NoValidDepth(f"too few points near a plane to fit one ({int(inliers.sum())})")
         q = p[inliers]
         centre = q.mean(axis=0)
         normal = np.linalg.svd(q - centre, full_matrices=False)[2][2]
         r = (p - centre) @ normal
         scale = 1.4826 * np.median(np.abs(r[inliers] - np.median(r[inliers])))
+        if scale < 1e-9:  # quantised depth can make most residuals equal: fall back to their spread
+            scale = float(np.std(r[inliers]))
         new = np.abs(r) <= max(k_sigma * scale, 1e-6)
-        if np.array_equal(new, inliers):
-            break
+        if np.array_equal(new, inliers) or new.sum() < 3:
+            break  # settled, or the cut would leave too few points: keep the last fit
         inliers = new
     if normal @ centre > 0:
         normal = -normal

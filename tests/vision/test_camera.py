@@ -6,6 +6,7 @@ from vision.camera import (
     base_height_map,
     deproject,
     deproject_to_base,
+    fit_plane,
     intersect_rays_with_plane,
     intrinsics,
     project,
@@ -63,3 +64,13 @@ def test_ray_plane_intersection():
     pts = intersect_rays_with_plane(rays, np.array([0, 0, 500.0]), np.array([0, 0, 1.0]))
     assert np.allclose(pts[:, 2], 500.0)
     assert np.allclose(pts[0], [0, 0, 500.0])
+
+
+def test_plane_fit_survives_quantised_depth():
+    # a flat face seen square-on in whole millimetres: most residuals are exactly equal
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-50, 50, (500, 2))
+    z = np.full(500, 450.0)
+    z[:40] = 451.0
+    point, normal = fit_plane(np.column_stack([xy, z]))
+    assert abs(abs(normal[2]) - 1.0) < 1e-3 and abs(point[2] - 450.0) < 0.2
