@@ -1,10 +1,10 @@
 """A ray-casting renderer of what an eye-in-hand D435 sees: depth aligned to colour, and colour.
 
 Every pixel's ray is cast from the camera centre against the table plane and each box (slab test in
-the box's own frame, only for the pixels inside the box's projected bounding rectangle). Colour is a
-Lambertian shade of each surface's albedo (the chessboard's printed squares are a texture on the
-plate's top face), supersampled 3x3 at silhouette and face edges and over the chessboard, so edges
-fall at their true sub-pixel places as on a real sensor.
+the box's own frame, only for the pixels of the box's projected silhouette, nearest boxes first).
+Colour is a Lambertian shade of each surface's albedo (the chessboard's printed squares are a texture
+on the plate's top face), supersampled with nine samples in a rotated grid at silhouette and face
+edges and over the chessboard, so edges fall at their true sub-pixel places as on a real sensor.
 
 The depth noise model (:class:`DepthNoise`) follows the D435's stereo geometry:
 
@@ -400,9 +400,11 @@ class Renderer:
         vs, us = np.nonzero(edge)
         if us.size == 0:
             return
-        offs = (np.arange(s) + 0.5) / s - 0.5
-        ox, oy = np.meshgrid(offs, offs)
-        sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (s*s, 2)
+        # s*s samples in an "n-rooks" pattern (a rotated grid): every sample has its own row and its
+        # own column, so an edge along the pixel grid still sees s*s coverage levels, not s
+        n = s * s
+        k = np.arange(n)
+        sub = np.stack([(k + 0.5) / n - 0.5, ((k * (s + 1)) % n + 0.5) / n - 0.5], axis=1)  # (s*s, 2)
         pad = np.pad(obj, 1, mode="edge")
 
         def shade(vs: np.ndarray, us: np.ndarray) -> np.ndarray:
