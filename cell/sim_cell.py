@@ -20,7 +20,7 @@ from drivers.sim.scene import Chessboard
 from drivers.sim.world import SimTool, SimWorld, ZoneStock, build_world
 from recipes.loader import LoadedRecipe
 from states.context import Placement
-from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy
+from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy, yaw_deg
 
 SPARE_PARTS = 1
 
@@ -122,9 +122,7 @@ def sim_truth(world: SimWorld, loaded: LoadedRecipe, placements: list[Placement]
             double.append(label)
         _, b = min(near, key=lambda x: x[0])
         errors.append(float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3])))
-        yaw_true = np.degrees(np.arctan2(b.T_base_box[1, 0], b.T_base_box[0, 0]))
-        yaw_plan = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-        yaws.append(float(axis_angle_difference_deg(yaw_true, yaw_plan)))
+        yaws.append(float(axis_angle_difference_deg(yaw_deg(b.T_base_box), yaw_deg(T))))
 
     def stats(v):
         return (

@@ -199,7 +199,7 @@ class RunContext:
         best, best_turn = None, np.inf
         for yaw in (yaw_deg, yaw_deg + 180.0):
             T = pose_from_xyzrpy([x, y, z_cam, 180.0, 0.0, yaw]) @ invert(self.T_tcp_cam())
-            turn = _yaw_turn(here, T)
+            turn = yaw_turn_deg(here, T)
             if turn < best_turn:
                 best, best_turn = T, turn
         return best
@@ -208,7 +208,7 @@ class RunContext:
         """The TCP pose at (x, y, z), tool pointing down, TCP x along ``yaw_deg`` or ``yaw + 180``."""
         here = self.robot.tcp_pose()
         cands = [pose_from_xyzrpy([x, y, z, 180.0, 0.0, yaw]) for yaw in (yaw_deg, yaw_deg + 180.0)]
-        return min(cands, key=lambda T: _yaw_turn(here, T))
+        return min(cands, key=lambda T: yaw_turn_deg(here, T))
 
     def vacuum(self, on: bool) -> None:
         tool = self.tool_spec()
@@ -223,15 +223,8 @@ class RunContext:
         return self.robot.digital_input(tool.vacuum_input)
 
 
-def _yaw_turn(a: np.ndarray, b: np.ndarray) -> float:
+def yaw_turn_deg(a: np.ndarray, b: np.ndarray) -> float:
     """How far (deg) the tool turns about base z from pose a to pose b (the wrist's unwinding cost)."""
     ya = pose_to_xyzrpy(a)[5]
     yb = pose_to_xyzrpy(b)[5]
     return float(abs((yb - ya + 180.0) % 360.0 - 180.0))
-
-
-def circular_axis_mean_deg(angles_deg: list[float]) -> float:
-    """Mean of axis angles (period 180 degrees), in (-90, 90]."""
-    a = np.radians(np.asarray(angles_deg, float) * 2.0)
-    m = np.degrees(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) / 2.0
-    return float(m if m > -90.0 else m + 180.0)

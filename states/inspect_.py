@@ -11,7 +11,7 @@ import numpy as np
 
 from states.context import RunContext
 from states.verify import look
-from vision.poses import axis_angle_difference_deg, invert, pose_from_xyzrpy
+from vision.poses import axis_angle_difference_deg, invert, pose_from_xyzrpy, yaw_deg
 
 
 def run(ctx: RunContext) -> str:
@@ -21,7 +21,7 @@ def run(ctx: RunContext) -> str:
     planned = pose_from_xyzrpy(placement.planned)
     top = planned @ pose_from_xyzrpy([0, 0, material.thickness_mm, 0, 0, 0])
     x, y, z = top[:3, 3]
-    yaw = float(np.degrees(np.arctan2(planned[1, 0], planned[0, 0])))
+    yaw = yaw_deg(planned)
     found = look(ctx, material, x, y, z, yaw, f"inspect_{len(p.placements) - 1:03d}", 1, ctx.profile.assembly.z)
     if not found:
         ctx.event("inspect_unseen", material=material.name, target=placement.target)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from states.context import CLEARANCE_MM, PRESS_MM, Placement, RoutineError, RowState, RunContext, _yaw_turn
+from states.context import CLEARANCE_MM, PRESS_MM, Placement, RoutineError, RowState, RunContext, yaw_turn_deg
 from states.targets import advance_rows, commit_row, row_target
 from vision.poses import invert, pose_from_xyzrpy, pose_to_xyzrpy
 
@@ -42,7 +42,7 @@ def run(ctx: RunContext) -> str:
     for flip in (0.0, 180.0):
         T_top = T_target @ pose_from_xyzrpy([0, 0, material.thickness_mm, 0, 0, flip])
         cands.append(T_top @ invert(T_tcp_part))
-    T_place = min(cands, key=lambda T: _yaw_turn(here, T))
+    T_place = min(cands, key=lambda T: yaw_turn_deg(here, T))
     above = T_place.copy()
     above[2, 3] += CLEARANCE_MM + PRESS_MM
     ctx.travel(above)

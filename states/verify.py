@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from states.context import CLEARANCE_MM, PRESS_MM, RoutineError, RunContext, circular_axis_mean_deg
+from states.context import CLEARANCE_MM, PRESS_MM, RoutineError, RunContext
 from vision.detect import DetectionParams, detect_materials
 from vision.materials import Material
 from vision.overlay import draw_detections
-from vision.poses import invert, pose_from_xyzrpy, pose_to_xyzrpy
+from vision.poses import circular_axis_mean_deg, invert, pose_from_xyzrpy, pose_to_xyzrpy
 
 FRAMES = 3
 MOVED_MM = 10.0

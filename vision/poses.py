@@ -74,6 +74,22 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     )
 
 
+def yaw_deg(T: np.ndarray) -> float:
+    """Heading (degrees) of the frame's x axis about the base z axis, projected on the x-y plane."""
+    return float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
+
+
+def circular_axis_mean_deg(angles_deg: Sequence[float] | np.ndarray) -> float:
+    """Mean of axis angles (period 180 degrees), in (-90, 90].
+
+    >>> round(circular_axis_mean_deg([89.0, -89.0]), 6)
+    90.0
+    """
+    a = np.radians(np.asarray(angles_deg, float) * 2.0)
+    m = np.degrees(np.arctan2(np.sin(a).mean(), np.cos(a).mean())) / 2.0
+    return float(m if m > -90.0 else m + 180.0)
+
+
 def wrap_axis_angle_deg(angle_deg: float | np.ndarray) -> float | np.ndarray:
     """Wrap the angle of an axis (a direction without sign) into (-90, 90] degrees."""
     a = np.mod(np.asarray(angle_deg, dtype=float) + 90.0, 180.0) - 90.0

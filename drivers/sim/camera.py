@@ -13,8 +13,9 @@ import numpy as np
 from drivers.sim.render import DepthNoise, Renderer, default_intrinsics
 from drivers.sim.scene import Scene
 from drivers.sim.world import SimWorld
+from vision.camera import project
 from vision.frame import Frame
-from vision.poses import invert
+from vision.poses import invert, transform_points
 
 
 class SimCamera:
@@ -42,11 +43,8 @@ class SimCamera:
         K, w, h = default_intrinsics()
         T_cam_base = invert(T_base_cam)
         corners = np.stack([Renderer.box_corners(b) for b in scene.boxes])  # (n, 8, 3)
-        cam = corners @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-        z = cam[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * cam[..., 0] / z + K[0, 2]
-            v = K[1, 1] * cam[..., 1] / z + K[1, 2]
+        uv, z = project(transform_points(T_cam_base, corners.reshape(-1, 3)), K)
+        u, v, z = uv[:, 0].reshape(-1, 8), uv[:, 1].reshape(-1, 8), z.reshape(-1, 8)
         front = (z > 1.0).all(axis=1)
         inside = ~front | ((u.max(axis=1) >= 0) & (u.min(axis=1) < w) & (v.max(axis=1) >= 0) & (v.min(axis=1) < h))
         return b"".join(b.T_base_box.tobytes() for b, vis in zip(scene.boxes, inside, strict=True) if vis)

@@ -21,6 +21,7 @@ from vision.poses import (
     pose_from_xyzrpy,
     transform_points,
     wrap_axis_angle_deg,
+    yaw_deg,
 )
 
 
@@ -75,7 +76,7 @@ def random_pickup_scene(
             # the middle of the support (so it rests stably), overhanging it where it is larger
             k = stackable[int(rng.integers(len(stackable)))]
             sup = boxes[k]
-            yaw_sup = np.degrees(np.arctan2(sup.T_base_box[1, 0], sup.T_base_box[0, 0]))
+            yaw_sup = yaw_deg(sup.T_base_box)
             local = rng.uniform(-1, 1, 2) * [0.2 * sup.size[0], 0.2 * sup.size[1]]
             c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
             yaw = yaw_sup + rng.uniform(-8, 8)
@@ -121,8 +122,7 @@ def random_pickup_scene(
 
 def _board_footprint(board: Chessboard, grow: float):
     T, half = board.plate_box()
-    yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-    return _footprint(T[0, 3], T[1, 3], yaw, 2 * half[0], 2 * half[1], grow)
+    return _footprint(T[0, 3], T[1, 3], yaw_deg(T), 2 * half[0], 2 * half[1], grow)
 
 
 def tinted_color(name: str, rng: np.random.Generator) -> tuple[int, int, int]:
@@ -181,7 +181,7 @@ def visible_parts(scene: Scene, render: Render, samples: int = 24, margin_px: fl
             and np.all(cuv[:, 1] >= margin_px)
             and np.all(cuv[:, 1] <= h - 1 - margin_px)
         )
-        yaw = float(wrap_axis_angle_deg(np.degrees(np.arctan2(box.T_base_box[1, 0], box.T_base_box[0, 0]))))
+        yaw = float(wrap_axis_angle_deg(yaw_deg(box.T_base_box)))
         out.append(PartTruth(i, box.material, box.top_center(), yaw, float(seen.mean()), in_view))
     return out
 

@@ -30,7 +30,7 @@ import numpy as np
 import yaml
 
 from vision.errors import CellError
-from vision.poses import pose_from_xyzrpy, transform_points
+from vision.poses import pose_from_xyzrpy, transform_points, yaw_deg
 
 
 class SceneError(CellError):
@@ -67,6 +67,12 @@ class Box:
         L, W, H = self.size
         local = np.array([[-L / 2, -W / 2, H], [L / 2, -W / 2, H], [L / 2, W / 2, H], [-L / 2, W / 2, H]])
         return transform_points(self.T_base_box, local)
+
+    def footprint(self, grow_mm: float = 0.0):
+        """The box's outline on the x-y plane as an OpenCV rotated rectangle, grown by ``grow_mm``."""
+        L, W, _ = self.size
+        T = self.T_base_box
+        return ((float(T[0, 3]), float(T[1, 3])), (L + 2 * grow_mm, W + 2 * grow_mm), yaw_deg(T))
 
     def top_center(self) -> np.ndarray:
         """Centre of the top face in the base frame (3,)."""

@@ -20,7 +20,7 @@ import numpy as np
 from drivers.sim.faults import FaultPlan
 from drivers.sim.layout import random_pickup_scene, tinted_color
 from drivers.sim.scene import Box, Chessboard, Scene
-from vision.poses import invert, pose_from_xyzrpy, transform_points
+from vision.poses import invert, pose_from_xyzrpy, transform_points, yaw_deg
 
 #: How far (mm) a cup may be above a top face and still grip, and how far the tool's spring gives.
 GRIP_ABOVE_MM = 1.5
@@ -150,23 +150,18 @@ class SimWorld:
     def _settle(self, i: int) -> None:
         b = self.scene.boxes[i]
         T = b.T_base_box
-        yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
-        fp = _footprint(T[0, 3], T[1, 3], yaw, b.size[0], b.size[1])
+        fp = b.footprint()
         support = self.scene.table_z
         for j, other in enumerate(self.scene.boxes):
             if j == i:
                 continue
-            To = other.T_base_box
             top = float(other.top_center()[2])
             if top > T[2, 3] + b.size[2]:  # above this part's top: not under it
                 continue
-            fo = _footprint(
-                To[0, 3], To[1, 3], np.degrees(np.arctan2(To[1, 0], To[0, 0])), other.size[0], other.size[1]
-            )
-            kind, region = cv2.rotatedRectangleIntersection(fp, fo)
+            kind, region = cv2.rotatedRectangleIntersection(fp, other.footprint())
             if kind != cv2.INTERSECT_NONE and region is not None and cv2.contourArea(region) > 1.0:
                 support = max(support, top)
-        b.T_base_box = pose_from_xyzrpy([T[0, 3], T[1, 3], support, 0.0, 0.0, yaw])
+        b.T_base_box = pose_from_xyzrpy([T[0, 3], T[1, 3], support, 0.0, 0.0, yaw_deg(T)])
 
     # -- persistence (a resumed dry run continues in the same world) --------------------------------
     def to_json(self) -> dict:
@@ -245,10 +240,6 @@ class SimWorld:
         )
 
 
-def _footprint(x, y, yaw_deg, length, width):
-    return ((float(x), float(y)), (float(length), float(width)), float(yaw_deg))
-
-
 @dataclass
 class ZoneStock:
     """What the sim lays out on one pickup zone: its area and height, and parts per material.
@@ -305,7 +296,7 @@ def build_world(
             raise ValueError(f"pickup zone {zi}: no room for {len(piles)} piles in {zone.area}")
         for base, (m, height) in zip(layout.boxes, piles, strict=True):
             T = base.T_base_box
-            yaw0 = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+            yaw0 = yaw_deg(T)
             x0, y0, z = T[0, 3], T[1, 3], T[2, 3]
             for level in range(height):
                 dx, dy = (0.0, 0.0) if level == 0 else rng.uniform(-12.0, 12.0, 2)
