@@ -243,6 +243,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         camera=args.camera,
         record=args.record,
         extruder=args.extruder,
+        time_scale=args.time_scale,
     )
     return _report(result, args.json)
 
@@ -278,6 +279,16 @@ def _speed_scale(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not 0.0 < v <= 1.0:
         raise argparse.ArgumentTypeError(f"{v} is not in (0, 1]")
+    return v
+
+
+def _time_scale(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 100.0:
+        raise argparse.ArgumentTypeError(f"{v} is not in [0, 100]")
     return v
 
 
@@ -416,7 +427,7 @@ def _report(result, as_json: bool) -> int:
         for reason in s["faults"]:
             print(f"fault: {reason}")
         print(f"run folder: {s['run_dir']}")
-    return 0 if result.state == "Done" else 1
+    return result.exit_status
 
 
 def _inspection_line(r: dict, truth: dict | None) -> str:
@@ -634,6 +645,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="a real extruder board (device path or pyserial URL) instead of the profile's; with --sim the "
         "simulated world deposits what it is commanded to feed",
     )
+    r.add_argument(
+        "--time-scale",
+        type=_time_scale,
+        default=0.0,
+        metavar="S",
+        help="with --sim: wall seconds each simulated second of motion takes (default 0, as fast as it "
+        "computes; 1 is real time)",
+    )
     r.set_defaults(func=_cmd_run)
 
     rs = sub.add_parser("resume", help="continue a run that stopped in Fault from its checkpoint")
@@ -739,9 +758,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except SystemExit as exc:  # --help
         return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal outside a run's machine (cell.stopping)
         print("Interrupted", file=sys.stderr)
-        return 130
+        return int(getattr(exc, "exit_status", 130))
 
 
 if __name__ == "__main__":  # pragma: no cover

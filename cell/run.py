@@ -1,14 +1,16 @@
 """Running a recipe: wire the drivers, the context and the machine; checkpoint; summarise; resume.
 
 A run folder holds ``run.json`` (what was run: recipe, seed, sim or not, injected faults),
-``checkpoint.json`` (the progress, after every transition), ``world.json`` (in a dry run: the sim
-world at that checkpoint, so a resumed dry run continues in the same world), the event log, the
-artifacts and ``summary.json``.
+``checkpoint.json`` (the progress after every transition and, in a dry run, the sim world at that moment,
+in one atomic write, so a kill at any instant leaves the two consistent and a resumed dry run continues
+in the same world), ``run.lock`` (the owner's lock and PID), the event log, the artifacts and
+``summary.json``.
 """
 
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -28,7 +30,7 @@ from cell.devices import (
     parse_robot_url,
 )
 from cell.machine import CellMachine
-from cell.runs import RunStore, write_json_atomic
+from cell.runs import RunLock, RunStore, write_json_atomic
 from cell.sim_cell import (
     attach_inspections,
     build_sim,
@@ -38,6 +40,7 @@ from cell.sim_cell import (
     sim_profiler,
     sim_truth,
 )
+from cell.stopping import StopRequested, StopSignals, stop_signals
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from drivers.realsense import RecordingWriter
 from drivers.sim.faults import FaultPlan
@@ -56,6 +59,15 @@ class RunError(CellError):
 class RunResult:
     state: str
     summary: dict
+    #: the stop signal that ended the run (SIGTERM, SIGHUP, SIGINT), if one did
+    stopped_by: int | None = None
+
+    @property
+    def exit_status(self) -> int:
+        """0 Done, 1 Fault, 128 + the signal for a run a stop signal ended."""
+        if self.stopped_by is not None:
+            return 128 + self.stopped_by
+        return 0 if self.state == "Done" else 1
 
 
 class RecordingCamera:
@@ -102,6 +114,7 @@ def build_devices(
     speed_scale: float,
     camera: str | None = None,
     extruder: str | None = None,
+    time_scale: float = 0.0,
 ) -> Devices:
     """The devices of a run (not connected). With a world: a dry run (``url`` sim) or an air run, with the
     sim camera; without: a production run with the real robot and the camera ``camera`` (or the profile's)."""
@@ -118,7 +131,7 @@ def build_devices(
         return Devices(real, make_camera(camera, loaded.profile), None, extruder=ext)
     if camera not in (None, "sim"):
         raise RunError(f"--camera {camera}: with --sim the camera is the simulated one (it renders the sim world)")
-    sim_robot, sim_camera = sim_drivers(world, loaded, seed)
+    sim_robot, sim_camera = sim_drivers(world, loaded, seed, time_scale)
     air = None if url.kind == "sim" else AirRobot(make_robot(url), sim_robot)
     ext = world.extruder
     if extruder is not None and ext is not None:
@@ -157,11 +170,19 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
         if devices.air is not None:
             devices.air.follow()
     except BaseException:
-        devices.robot.close()
-        devices.camera.close()
-        if devices.extruder is not None:
-            devices.extruder.close()
+        close_devices(devices)
         raise
+
+
+def close_devices(devices: Devices) -> None:
+    """Close every device of a run that will not start (each one tried, whatever the others do)."""
+    for dev in (devices.robot, devices.camera, devices.extruder, devices.profiler):
+        if dev is None:
+            continue
+        try:
+            dev.close()
+        except CellError:
+            pass
 
 
 def _planned(loaded: LoadedRecipe, progress: Progress) -> int:
@@ -182,8 +203,12 @@ def _execute(
     devices: Devices,
     progress: Progress,
     live: Callable[[str, bool], None] | None,
+    stops: StopSignals,
 ) -> RunResult:
-    """Walk the machine over connected devices (:func:`start_devices`), checkpointing every transition."""
+    """Walk the machine over connected devices (:func:`start_devices`), checkpointing every transition.
+
+    A stop signal (``stops``) while the machine runs is a fault like any other; once the machine is in
+    Fault, or has ended, no signal interrupts what follows (safing, checkpoint, summary)."""
     world = devices.world
     ctx = _context(loaded, devices, store, progress)
     t0 = time.monotonic()
@@ -193,11 +218,14 @@ def _execute(
     total = _planned(loaded, progress)
 
     def checkpoint(state: str) -> None:
+        record = {"state": state, "progress": progress.to_json()}
         if world is not None:
-            write_json_atomic(store.path / "world.json", world.to_json())
-        write_json_atomic(store.path / "checkpoint.json", {"state": state, "progress": progress.to_json()})
+            record["world"] = world.to_json()  # with the progress, in one write: never one without the other
+        write_json_atomic(store.path / "checkpoint.json", record)
 
     def on_transition(t: dict) -> None:
+        if t["state"] == "Fault":
+            stops.disarm()  # the cell is making itself safe: a signal now is counted, not raised
         store.transition(t)
         checkpoint(t["state"])
         if live is not None:
@@ -215,7 +243,10 @@ def _execute(
     machine = CellMachine(ctx, on_transition)
     try:
         final = machine.run()
-    finally:  # the end of every run, a fault or Ctrl-C: the heater goes off, the feed stops
+    except StopRequested:  # a signal in the instant between the last transition and the machine's return
+        final = machine.state
+    finally:  # the end of every run, a fault or a stop signal: the heater goes off, the feed stops
+        stops.disarm()
         if devices.extruder is not None:
             try:
                 devices.extruder.safe_off()
@@ -263,10 +294,12 @@ def _execute(
                 summary["print"]["intersections"]["within_1mm"] = summary["sim_truth"]["print"]["found_within_1mm"]
         if ctx.inspection_results:
             summary["sim_truth"]["inspections"] = inspection_truth(world, loaded, ctx.inspection_results)
+    if stops.received:
+        summary["stopped_by"] = signal.Signals(stops.first).name
     store.write_json("summary.json", summary)
     store.event("summary", **{k: v for k, v in summary.items() if k != "run_dir"})
     store.close()
-    return RunResult(final, summary)
+    return RunResult(final, summary, stops.first)
 
 
 def _context(loaded: LoadedRecipe, devices: Devices, store: RunStore, progress: Progress) -> RunContext:
@@ -326,45 +359,56 @@ def run_recipe(
     camera: str | None = None,
     record: str | Path | None = None,
     extruder: str | None = None,
+    time_scale: float = 0.0,
 ) -> RunResult:
     """Run a recipe from the start.
 
     ``sim`` with the robot ``sim`` (the profile's or ``robot_url``) is a dry run; ``sim`` with a real
     robot's URL is an air run (the real arm moves, the world is simulated); without ``sim`` it is a
     production run on the real cell (``camera``: ``realsense[:SERIAL]`` or a recording; default the
-    profile's). ``record`` also writes every captured frame to a ``.db3`` recording.
+    profile's). ``record`` also writes every captured frame to a ``.db3`` recording. ``time_scale``: in a
+    dry run, the wall seconds each simulated second of motion takes (0, the default: as fast as it computes;
+    1: real time, to watch it).
     """
-    loaded = load_recipe(recipe_path)
-    plan = FaultPlan.parse(faults)
-    url = parse_robot_url(robot_url or loaded.profile.robot.url)
-    if not sim and url.kind == "sim":
-        raise RunError(f"{recipe_path}: the robot is the sim; add --sim for a dry run, or give --robot URL")
-    if not sim and plan.faults:
-        raise RunError("--fault injects faults into the simulated cell: it needs --sim")
-    world = build_sim(loaded, seed, plan) if sim else None
-    devices = build_devices(loaded, url, world, seed, speed_scale, camera, extruder)
-    if record is not None:
-        devices.camera = RecordingCamera(devices.camera, RecordingWriter(record, serial=devices.camera.serial or "sim"))
-    # the tool on the flange at start: the sim's, or on the real cell the profile's first (docs say so)
-    progress = Progress(active_tool=world.active_tool if world is not None else loaded.profile.tools[0].name)
-    start_devices(devices, loaded, progress)  # before the run folder: a cell that cannot start leaves none
-    store = RunStore.create(Path(runs_root), loaded.recipe.name, frames=frames)
-    write_json_atomic(
-        store.path / "run.json",
-        {
-            "recipe": str(Path(recipe_path).resolve()),
-            "sim": sim,
-            "robot": str(url),
-            "camera": camera,
-            "speed_scale": speed_scale,
-            "seed": seed,
-            "faults": faults or [],
-            "frames": frames,
-            "wall_seconds": 0.0,
-        },
-    )
-    store.event("run_start", recipe=str(recipe_path), seed=seed, faults=faults or [], sim=sim, robot=str(url))
-    return _execute(loaded, store, devices, progress, live)
+    with stop_signals() as stops:
+        loaded = load_recipe(recipe_path)
+        plan = FaultPlan.parse(faults)
+        url = parse_robot_url(robot_url or loaded.profile.robot.url)
+        if not sim and url.kind == "sim":
+            raise RunError(f"{recipe_path}: the robot is the sim; add --sim for a dry run, or give --robot URL")
+        if not sim and plan.faults:
+            raise RunError("--fault injects faults into the simulated cell: it needs --sim")
+        world = build_sim(loaded, seed, plan) if sim else None
+        if time_scale and not sim:
+            raise RunError("--time-scale paces the simulated cell: it needs --sim")
+        devices = build_devices(loaded, url, world, seed, speed_scale, camera, extruder, time_scale)
+        if record is not None:
+            serial = devices.camera.serial or "sim"
+            devices.camera = RecordingCamera(devices.camera, RecordingWriter(record, serial=serial))
+        # the tool on the flange at start: the sim's, or on the real cell the profile's first (docs say so)
+        progress = Progress(active_tool=world.active_tool if world is not None else loaded.profile.tools[0].name)
+        start_devices(devices, loaded, progress)  # before the run folder: a cell that cannot start leaves none
+        try:
+            store = RunStore.create(Path(runs_root), loaded.recipe.name, frames=frames)
+            write_json_atomic(
+                store.path / "run.json",
+                {
+                    "recipe": str(Path(recipe_path).resolve()),
+                    "sim": sim,
+                    "robot": str(url),
+                    "camera": camera,
+                    "speed_scale": speed_scale,
+                    "seed": seed,
+                    "faults": faults or [],
+                    "frames": frames,
+                    "wall_seconds": 0.0,
+                },
+            )
+            store.event("run_start", recipe=str(recipe_path), seed=seed, faults=faults or [], sim=sim, robot=str(url))
+        except BaseException:
+            close_devices(devices)
+            raise
+        return _execute(loaded, store, devices, progress, live, stops)
 
 
 def resume_run(
@@ -379,14 +423,43 @@ def resume_run(
     air run, nor the reverse). Injected faults do not fire again: the resumed run is the recovery.
     """
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir}: not a run folder (not a folder)")
+    if not (run_dir / "run.json").is_file():
+        raise RunError(f"{run_dir}: not a run folder (no run.json)")
+    with stop_signals() as stops:
+        lock = RunLock(run_dir)  # before reading the checkpoint: the one this process resumes from is its own
+        try:
+            return _resume(run_dir, lock, stops, live, robot_url, speed_scale)
+        except BaseException:
+            lock.release()
+            raise
+
+
+def _resume(
+    run_dir: Path,
+    lock: RunLock,
+    stops: StopSignals,
+    live: Callable[[str, bool], None] | None,
+    robot_url: str | None,
+    speed_scale: float | None,
+) -> RunResult:
     try:
         info = json.loads((run_dir / "run.json").read_text())
         ckpt = json.loads((run_dir / "checkpoint.json").read_text())
     except FileNotFoundError as exc:
         raise RunError(f"{run_dir}: not a run folder (no {Path(exc.filename).name})") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
         raise RunError(f"{run_dir}: damaged run files ({exc})") from None
-    progress = Progress.from_json(ckpt["progress"])
+    if not isinstance(info, dict) or not isinstance(ckpt, dict) or not isinstance(ckpt.get("progress"), dict):
+        raise RunError(f"{run_dir}: damaged run files (run.json or checkpoint.json is not a run's record)")
+    world_json = ckpt.get("world") if info.get("sim") else None
+    if info.get("sim") and not isinstance(world_json, dict):
+        raise RunError(f"{run_dir}: damaged run files (the checkpoint of a dry run holds no sim world)")
+    try:
+        progress = Progress.from_json(ckpt["progress"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise RunError(f"{run_dir}: damaged checkpoint ({type(exc).__name__}: {exc})") from None
     if progress.done:
         raise RunError(f"{run_dir}: the run is already complete")
     loaded = load_recipe(info["recipe"])
@@ -401,17 +474,24 @@ def resume_run(
     if (url.kind == "sim") != (recorded.kind == "sim"):
         raise RunError(f"{run_dir}: the run used the robot {recorded}; it cannot be resumed with {url}")
     world = None
-    if info.get("sim"):
-        world = SimWorld.from_json(json.loads((run_dir / "world.json").read_text()))
+    if world_json is not None:
+        try:
+            world = SimWorld.from_json(world_json)
+        except (TypeError, ValueError, KeyError, IndexError) as exc:
+            raise RunError(f"{run_dir}: damaged checkpoint: its sim world ({type(exc).__name__}: {exc})") from None
         attach_inspections(world, loaded, int(info.get("seed", 0)))
         for f in world.faults.faults:
             f.fired = True
     scale = float(info.get("speed_scale", 1.0) if speed_scale is None else speed_scale)
     devices = build_devices(loaded, url, world, int(info.get("seed", 0)) + 7919, scale, info.get("camera"))
     start_devices(devices, loaded, progress)
-    store = RunStore(run_dir, frames=info.get("frames", "decisions"))
-    store.event("resume", from_state=ckpt["state"], placed=len(progress.placements), robot=str(url))
-    return _execute(loaded, store, devices, progress, live)
+    try:
+        store = RunStore(run_dir, frames=info.get("frames", "decisions"), lock=lock)
+        store.event("resume", from_state=ckpt["state"], placed=len(progress.placements), robot=str(url))
+    except BaseException:
+        close_devices(devices)
+        raise
+    return _execute(loaded, store, devices, progress, live, stops)
 
 
 def run_robot(run_dir: str | Path) -> RobotURL:

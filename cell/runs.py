@@ -8,6 +8,7 @@ folders (``fibre/``: element tables, mesh, FEA fragment; ``tape/``: profile reco
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import re
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from vision.errors import CellError
 from vision.frame import Frame
 from vision.overlay import save_png
 
@@ -47,16 +49,54 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-class RunStore:
-    """Writes one run's folder. ``clock`` gives the cell's time (simulated in a dry run)."""
+class RunFolderBusy(CellError):
+    """Another process owns the run folder (a run or a resume of it is going on)."""
 
-    def __init__(self, path: Path, frames: str = "decisions") -> None:
+
+class RunLock:
+    """The exclusive ownership of a run folder: ``fcntl.flock`` on its ``run.lock``, which holds the owner's PID.
+
+    Held by a run and by a resume for their whole life, so two processes never drive one cell from one
+    folder; the kernel releases it when the owner exits, however it exits.
+    """
+
+    NAME = "run.lock"
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / self.NAME
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
+            raise RunFolderBusy(
+                f"{folder}: the run folder is in use by another process (PID {owner}); "
+                "wait for it to end, or stop it, before resuming"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases the lock
+            self._fd = None
+
+
+class RunStore:
+    """Writes one run's folder, which it owns (:class:`RunLock`) until :meth:`close`. ``clock`` gives the
+    cell's time (simulated in a dry run)."""
+
+    def __init__(self, path: Path, frames: str = "decisions", lock: RunLock | None = None) -> None:
+        if frames not in FRAME_POLICIES:
+            raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {frames!r}")
         self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.lock = lock or RunLock(self.path)
         (self.path / "frames").mkdir(parents=True, exist_ok=True)
         (self.path / "overlays").mkdir(parents=True, exist_ok=True)
         self._events = open(self.path / "events.jsonl", "a", buffering=1)
-        if frames not in FRAME_POLICIES:
-            raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {frames!r}")
         self.frames = frames
         self.state = ""
         self.clock = lambda: 0.0
@@ -69,12 +109,15 @@ class RunStore:
     def create(cls, root: Path, recipe_name: str, **kw) -> RunStore:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
         slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", recipe_name)[:60]
-        path = Path(root) / f"{stamp}-{slug}"
-        k = 1
-        while path.exists():
-            k += 1
-            path = Path(root) / f"{stamp}-{slug}-{k}"
-        return cls(path, **kw)
+        Path(root).mkdir(parents=True, exist_ok=True)
+        for k in range(1, 1000):
+            path = Path(root) / (f"{stamp}-{slug}" if k == 1 else f"{stamp}-{slug}-{k}")
+            try:
+                path.mkdir()  # atomic: of runs started at once, each gets a folder of its own
+            except FileExistsError:
+                continue
+            return cls(path, **kw)
+        raise RunFolderBusy(f"{root}: no free run folder name for {stamp}-{slug}")
 
     def event(self, kind: str, **data: Any) -> None:
         rec = {
@@ -147,3 +190,4 @@ class RunStore:
         finally:
             self._writer.shutdown(wait=True)
             self._events.close()
+            self.lock.release()

@@ -208,10 +208,11 @@ def camera_intrinsics(loaded: LoadedRecipe) -> tuple[np.ndarray, int, int]:
     return intrinsics(f, f, (c.width - 1) / 2.0, (c.height - 1) / 2.0), c.width, c.height
 
 
-def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int):
-    """The sim robot and camera of a world (a printing cell's camera sees its bed)."""
+def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: float = 0.0):
+    """The sim robot and camera of a world (a printing cell's camera sees its bed); ``time_scale``: wall
+    seconds a motion takes a simulated second (0: as fast as it computes)."""
     p = loaded.profile
-    robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s)
+    robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s, time_scale=time_scale)
     if world.bed is not None:
         K, w, h = camera_intrinsics(loaded)
         robot.motion_listeners.append(world.extruder.motion)
@@ -237,21 +238,28 @@ def sim_truth(world: SimWorld, loaded: LoadedRecipe, placements: list[Placement]
             for k in range(len(task.targets)):
                 if k not in done:
                     missing.append(f"{ti}:{k}")
-    for material, planned, label in planned_targets:
-        m = mats[material]
-        T = pose_from_xyzrpy(planned)
-        near = []
-        for b in parts:
-            d = np.linalg.norm(b.T_base_box[:2, 3] - T[:2, 3])
-            if d < m.width_mm / 2 and abs(b.T_base_box[2, 3] - T[2, 3]) < 5.0:
-                near.append((d, b))
+    # each part lying in the footprint of a placement's target is the target's whose position it is nearest
+    # in 3D, at any height: a part lying on a part makes its target doubled, wherever it came to rest
+    targets = [(mats[material], pose_from_xyzrpy(planned), label) for material, planned, label in planned_targets]
+    owned: list[list] = [[] for _ in targets]
+    for b in parts:
+        best, best_d = None, np.inf
+        for k, (m, T, _) in enumerate(targets):
+            if np.linalg.norm(b.T_base_box[:2, 3] - T[:2, 3]) >= m.width_mm / 2:
+                continue
+            d = float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3]))
+            if d < best_d:
+                best, best_d = k, d
+        if best is not None:
+            owned[best].append((best_d, b))
+    for (_, T, label), near in zip(targets, owned, strict=True):
         if not near:
             missing.append(label)
             continue
         if len(near) > 1:
             double.append(label)
-        _, b = min(near, key=lambda x: x[0])
-        errors.append(float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3])))
+        d, b = min(near, key=lambda x: x[0])
+        errors.append(d)
         yaws.append(float(axis_angle_difference_deg(yaw_deg(b.T_base_box), yaw_deg(T))))
 
     def stats(v):

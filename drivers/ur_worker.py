@@ -909,11 +909,13 @@ def error_reply(request_id: int, exc: BaseException) -> tuple:
 def serve(conn: Any, host: str, options: dict | None = None) -> None:
     """The worker's main loop: read ``(id, op, args)`` from ``conn``, run it on a :class:`URSession`, reply.
 
-    SIGINT is ignored (Ctrl-C reaches the whole process group; the parent decides). Ends after ``close`` or when
-    the parent goes away (end of file), closing the session.
+    SIGINT, SIGTERM and SIGHUP are ignored (Ctrl-C, a hang-up and a supervisor's stop reach the whole process
+    group or cgroup; the parent decides, and it needs this worker to stop the arm). Ends after ``close`` or
+    when the parent goes away (end of file), closing the session.
     """
     try:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(s, signal.SIG_IGN)
     except ValueError:  # not the main thread (tests run the loop in a thread)
         pass
     session = URSession(host, **(options or {}))

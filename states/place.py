@@ -58,5 +58,5 @@ def run(ctx: RunContext) -> str:
     if task is not None and task.fill_rows is not None:
         commit_row(task.fill_rows, p.rows[p.task], material)
     ctx.approach(above)
-    ctx.event("placed", material=material.name, target=index, row=row, planned=planned)
+    ctx.event("placed", task=p.task, material=material.name, target=index, row=row, planned=planned)
     return "inspect"

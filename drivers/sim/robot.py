@@ -1,12 +1,16 @@
 """The simulated robot: the :class:`~drivers.protocols.Robot` protocol over a :class:`SimWorld`.
 
 It refuses TCP poses outside the workspace box and speeds above the limit, keeps simulated time from
-distances and speeds (it never sleeps), drives the vacuum of the tool it carries through its digital
-outputs, and can be told to fail (``robot_disconnect``, ``drop_part``). It keeps a log of what it was
-told, like a real controller's.
+distances and speeds (as fast as it computes; with ``time_scale`` > 0 each motion also takes that many
+wall seconds a simulated second, through an injectable ``sleep``), drives the vacuum of the tool it
+carries through its digital outputs, and can be told to fail (``robot_disconnect``, ``drop_part``). It
+keeps a log of what it was told, like a real controller's.
 """
 
 from __future__ import annotations
+
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -23,8 +27,19 @@ class SimRobot:
 
     name = "sim-robot"
 
-    def __init__(self, world: SimWorld, workspace: tuple, max_speed_mm_s: float = 500.0) -> None:
+    def __init__(
+        self,
+        world: SimWorld,
+        workspace: tuple,
+        max_speed_mm_s: float = 500.0,
+        time_scale: float = 0.0,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not time_scale >= 0.0:
+            raise ValueError(f"time_scale must be 0 or more (wall seconds a simulated second), got {time_scale}")
         self.world = world
+        self.time_scale = float(time_scale)
+        self._sleep = sleep
         self.lo = np.asarray(workspace[0], float)
         self.hi = np.asarray(workspace[1], float)
         self.max_speed_mm_s = float(max_speed_mm_s)
@@ -87,6 +102,8 @@ class SimRobot:
         here = self.world.T_base_tcp()
         dist, angle = pose_difference(here, T)
         duration = SETTLE_S + max(dist / speed_mm_s, angle / ROTATION_DEG_S)
+        if self.time_scale > 0.0:
+            self._sleep(duration * self.time_scale)  # interrupted (a stop), the arm has not left
         self.world.clock_s += duration
         self._maybe_drop(here, T)
         self.world.move_flange(T @ invert(self.world.tool().T_flange_tcp))

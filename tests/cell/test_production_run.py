@@ -38,4 +38,4 @@ def test_a_production_run_uses_the_real_drivers_and_faults_cleanly(tmp_path, cap
     info = json.loads((run_dir / "run.json").read_text())
     assert info["sim"] is False and info["camera"] == str(recording)
     assert json.loads((run_dir / "checkpoint.json").read_text())["state"] == "Fault"
-    assert not (run_dir / "world.json").exists()
+    assert "world" not in json.loads((run_dir / "checkpoint.json").read_text())

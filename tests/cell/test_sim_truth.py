@@ -1,0 +1,43 @@
+"""The sim's scoring of a pick and place run against its truth, in 3D."""
+
+from helpers import MINI
+
+from cell.sim_cell import build_sim, sim_truth
+from drivers.sim.faults import FaultPlan
+from recipes.loader import load_recipe
+from states.context import Placement
+from vision.poses import pose_from_xyzrpy
+
+
+def _world_with(boards_at: list[list[float]]):
+    loaded = load_recipe(MINI)
+    world = build_sim(loaded, 3, FaultPlan.parse(None))
+    boards = [i for i in world.parts() if world.scene.boxes[i].material == "insulation"]
+    for i, pose in zip(boards, boards_at, strict=False):
+        world.scene.boxes[i].T_base_box = pose_from_xyzrpy(pose)
+    return loaded, world
+
+
+PLANNED = [Placement(0, 0, "insulation", [705, 0, 0, 0, 0, 0]), Placement(0, 1, "insulation", [1315, 0, 0, 0, 0, 0])]
+
+
+def test_parts_where_they_belong_are_scored_by_their_3d_error():
+    loaded, world = _world_with([[705.4, 0.3, 0, 0, 0, 0.2], [1315, -0.5, 0, 0, 0, 0]])
+    t = sim_truth(world, loaded, PLANNED)
+    assert t["double_placed"] == [] and t["missing"] == []
+    assert t["placement_error_mm"]["max"] == 0.5
+    assert t["yaw_error_deg"]["max"] == 0.2
+
+
+def test_a_part_lying_on_a_part_doubles_its_target_at_any_height():
+    loaded, world = _world_with([[705, 0, 0, 0, 0, 0], [705, 0, 50, 0, 0, 0]])
+    t = sim_truth(world, loaded, PLANNED)
+    assert t["double_placed"] == ["0:0"]
+    assert t["missing"] == ["0:1"]  # and the target it was meant for is empty
+    assert t["placement_error_mm"]["max"] == 0.0  # the one at the target is where it belongs
+
+
+def test_a_part_far_below_its_target_is_its_targets_not_missing():
+    loaded, world = _world_with([[705, 0, -20, 0, 0, 0], [1315, 0, 0, 0, 0, 0]])
+    t = sim_truth(world, loaded, PLANNED)
+    assert t["missing"] == [] and t["placement_error_mm"]["max"] == 20.0
