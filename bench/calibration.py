@@ -18,8 +18,8 @@ import _common  # noqa: F401  (one core, as the other benchmarks)
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drivers.sim.render import Renderer
-from drivers.sim.scene import Chessboard, Scene
+from drivers.world.render import Renderer
+from drivers.world.scene import Chessboard, Scene
 from vision.calibration import (
     ALL_METHODS,
     BoardSpec,

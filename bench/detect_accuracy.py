@@ -18,8 +18,8 @@ import time
 from _common import MATERIALS, SIZES, looking_down  # first: it limits numpy to one thread
 import numpy as np
 
-from drivers.sim.layout import random_pickup_scene, score_detections, visible_parts
-from drivers.sim.render import Renderer
+from drivers.world.layout import random_pickup_scene, score_detections, visible_parts
+from drivers.world.render import Renderer
 from vision.detect import detect_materials
 from vision.poses import axis_angle_difference_deg
 

@@ -3,7 +3,7 @@ of fibre systems on elements ranked good, against the sim's known orientation fi
 tilted (20 and 40 degrees), draped (a dome with shear) and curved parts; and the time to evaluate one
 1920 x 1080 frame of about 2000 elements (median of 5, one core).
 
-The sim (``drivers/sim/textile.py``) renders D435-like frames: depth noise growing with distance, lens blur
+The sim (``drivers/world/textile.py``) renders D435-like frames: depth noise growing with distance, lens blur
 0.7 px, colour noise. The textile must be resolved: about 10 pixels a yarn (6 yarns/cm at 1920 x 1080 from
 about 220 mm, 3 yarns/cm at 1280 x 720 from 300 mm); the timing frame, from 420 mm, has 5 pixels a yarn and
 its accuracy is reported too.
@@ -19,9 +19,9 @@ import time
 
 from _common import np  # first: it limits numpy and OpenCV to one thread
 
-from cell.sim_cell import fibre_truth
-from drivers.sim.render import DepthNoise
-from drivers.sim.textile import curved_panel, draped_dome, flat_panel
+from drivers.world.truth import fibre_truth
+from drivers.world.render import DepthNoise
+from drivers.world.textile import curved_panel, draped_dome, flat_panel
 from vision.camera import intrinsics
 from vision.fibre_map import inspect_fibre
 from vision.poses import pose_from_xyzrpy
@@ -42,7 +42,7 @@ def _space(scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def score(scene, result) -> dict:
-    """Good elements against the scene's true field (:func:`cell.sim_cell.fibre_truth`, as dry runs score
+    """Good elements against the scene's true field (:func:`drivers.world.truth.fibre_truth`, as dry runs score
     them), with every angle error kept as ``_errors`` to pool over the cases."""
     s = fibre_truth(scene, result, with_errors=True)
     s["_errors"] = s.pop("errors")

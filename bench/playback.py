@@ -17,7 +17,7 @@ from pathlib import Path
 from _common import np  # first: it limits numpy to one thread
 
 from drivers.realsense import RealSenseCamera, StreamSettings
-from drivers.sim.rs_recording import SynthCamera, analytic_scene, overview_pose, record
+from makers.rs_recording import SynthCamera, analytic_scene, overview_pose, record
 
 
 def _play(path: Path, w: int, h: int) -> tuple[int, float]:

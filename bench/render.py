@@ -8,8 +8,8 @@ import time
 from _common import SIZES, looking_down  # first: it limits numpy to one thread
 import numpy as np
 
-from drivers.sim.layout import random_pickup_scene
-from drivers.sim.render import Renderer
+from drivers.world.layout import random_pickup_scene
+from drivers.world.render import Renderer
 
 
 def main(repeats: int = 7) -> dict:

@@ -4,8 +4,9 @@ of its planned path, with an in-plane buckle, a gap and an out-of-plane buckle, 
 200 x 1280 window on one core; and two probes of where the analysis stops working (in-plane buckles of
 several sizes, a tool tilted across the laser line).
 
-The sim (``drivers/sim/profiler.py``): profiler at 100 Hz, 1280 points over 40 mm, 2 um noise, 30 um RMS
-vibration along the sensor's z (not in the poses), robot poses at 50 Hz, 25 mm/s (so a window is 50 mm of tape).
+The sim (``drivers/sim/profiler.py`` over ``drivers/world/tape.py``): profiler at 100 Hz, 1280 points over
+40 mm, 2 um noise, 30 um RMS vibration along the sensor's z (not in the poses), robot poses at 50 Hz,
+25 mm/s (so a window is 50 mm of tape).
 
 Usage: ``.venv/bin/python bench/tape.py [SEEDS]`` (default 1 seed: 0).
 """
@@ -19,7 +20,8 @@ import time
 
 from _common import np  # first: it limits numpy and OpenCV to one thread
 
-from drivers.sim.profiler import SimTape, TapeDefect, build_scan_cell
+from drivers.sim.rig import build_scan_cell
+from drivers.world.tape import SimTape, TapeDefect
 from vision.profiles import windows
 from vision.tape import analyse_window
 

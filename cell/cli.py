@@ -46,9 +46,9 @@ def _pose_arg(values: Sequence[str], what: str) -> np.ndarray:
 
 # -- commands ---------------------------------------------------------------------------------------
 def _cmd_sim_frame(args: argparse.Namespace) -> int:
-    from drivers.sim.layout import visible_parts
-    from drivers.sim.render import DepthNoise, Renderer, default_intrinsics
-    from drivers.sim.scene import load_scene
+    from drivers.world.layout import visible_parts
+    from drivers.world.render import DepthNoise, Renderer, default_intrinsics
+    from drivers.world.scene import load_scene
     from vision.camera import intrinsics
 
     scene = load_scene(args.scene)
@@ -294,7 +294,8 @@ def _time_scale(text: str) -> float:
 
 def _robot_with_tool(args: argparse.Namespace):
     """The robot of ``args.url``, connected, behind the guard of ``--cell`` (if given), with its tool declared."""
-    from cell.devices import DeviceError, guard, make_robot, parse_robot_url
+    from cell.devices import guard, make_robot, parse_robot_url
+    from drivers.errors import DeviceError
     from drivers.safety import GuardedRobot
     from recipes.loader import load_profile
     from vision.poses import pose_from_xyzrpy
@@ -320,7 +321,7 @@ def _robot_with_tool(args: argparse.Namespace):
     try:
         guarded.connect()
     except CellError as exc:
-        raise DeviceError(str(exc)) from None
+        raise DeviceError(str(exc)) from exc
     try:
         guarded.set_tool(tool, T_tcp)
     except BaseException:

@@ -17,11 +17,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.protocols import Robot
+from drivers.errors import DeviceError
+from drivers.protocols import Camera, Robot
 from drivers.safety import GuardedRobot
+from drivers.sim.camera import SimBedCamera, SimCamera, SimInspectionCamera
+from drivers.sim.extruder import SimExtruder
+from drivers.sim.profiler import SimPoseStream, SimProfiler
 from drivers.sim.robot import SimRobot
+from drivers.world.render import sim_intrinsics
+from drivers.world.tape import TapeLayup
+from drivers.world.world import SimWorld
+from recipes.loader import LoadedRecipe
 from recipes.schema import CellProfile
-from vision.errors import CellError
 from vision.poses import invert, pose_from_xyzrpy
 
 ABB_DEFAULT_PORT = 5000
@@ -62,10 +69,6 @@ def make_camera(choice: str | None, profile: CellProfile):
     if not Path(text).is_file():
         raise DeviceError(f"camera {text!r}: expected sim, realsense, realsense:SERIAL or a recording file that exists")
     return RealSenseCamera(recording=text, settings=camera_settings(profile))
-
-
-class DeviceError(CellError):
-    """A device cannot be built or connected; for several devices, one message lists them all."""
 
 
 @dataclass(frozen=True)
@@ -260,3 +263,48 @@ class AirExtruder:
             self.real.safe_off()
         finally:
             self.sim.safe_off()
+
+
+# -- the simulated cell's drivers ---------------------------------------------------------------------
+@dataclass
+class SimDrivers:
+    """The simulated drivers of a world, unconnected: a robot and a camera, and what the cell has besides."""
+
+    robot: SimRobot
+    camera: Camera
+    extruder: SimExtruder | None = None
+    profiler: SimProfiler | None = None
+    pose_stream: SimPoseStream | None = None
+
+
+def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: float = 0.0) -> SimDrivers:
+    """The simulated drivers of a world as the recipe's cell profile describes them: the robot (within the
+    workspace and speed limit; ``time_scale``: wall seconds a motion takes a simulated second, 0 as fast as it
+    computes), the camera (a printing cell's sees its bed, an inspection cell's its draped parts, others the
+    scene), the extruder of a printing cell and the profiler and pose stream of a cell that scans tapes."""
+    p = loaded.profile
+    robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s, time_scale=time_scale)
+    c = p.camera
+    K, w, h = sim_intrinsics(c.width, c.height, c.fx_px)
+    out = SimDrivers(robot, SimCamera(world, seed=seed))
+    if world.bed is not None:
+        out.extruder = SimExtruder(world.bed, world=world)
+        robot.motion_listeners.append(out.extruder.motion)
+        out.camera = SimBedCamera(world, world.bed, K, w, h, seed=seed)
+    elif world.textile is not None or c.mounting == "fixed":
+        fixed = pose_from_xyzrpy(c.T_base_cam) if c.mounting == "fixed" else None
+        out.camera = SimInspectionCamera(world, K, w, h, seed=seed, T_base_cam=fixed)
+    spec = p.profiler
+    if spec is not None and world.tapes:
+        tapes = world.tapes[0] if len(world.tapes) == 1 else TapeLayup(world.tapes)
+        out.profiler = SimProfiler(
+            robot,
+            tapes,
+            pose_from_xyzrpy(spec.T_tcp_sensor),
+            rate_hz=spec.rate_hz,
+            points_per_profile=spec.points,
+            fov_mm=spec.line_mm,
+            seed=seed,
+        )
+        out.pose_stream = SimPoseStream(robot, spec.pose_rate_hz)
+    return out

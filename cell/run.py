@@ -20,7 +20,6 @@ from pathlib import Path
 from cell.devices import (
     AirExtruder,
     AirRobot,
-    DeviceError,
     RobotURL,
     connect_all,
     guard,
@@ -28,23 +27,18 @@ from cell.devices import (
     make_extruder,
     make_robot,
     parse_robot_url,
+    sim_drivers,
 )
 from cell.machine import CellMachine
 from cell.runs import RunLock, RunStore, write_json_atomic
-from cell.sim_cell import (
-    attach_inspections,
-    build_sim,
-    inspection_truth,
-    print_truth,
-    sim_drivers,
-    sim_profiler,
-    sim_truth,
-)
 from cell.stopping import StopRequested, StopSignals, stop_signals
+from drivers.errors import DeviceError
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from drivers.realsense import RecordingWriter
-from drivers.sim.faults import FaultPlan
-from drivers.sim.world import SimWorld
+from drivers.world.build import build_sim
+from drivers.world.faults import FaultPlan
+from drivers.world.truth import inspection_truth, print_truth, sim_truth
+from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe, load_recipe
 from states.context import Progress, RunContext
 from vision.errors import CellError
@@ -131,15 +125,15 @@ def build_devices(
         return Devices(real, make_camera(camera, loaded.profile), None, extruder=ext)
     if camera not in (None, "sim"):
         raise RunError(f"--camera {camera}: with --sim the camera is the simulated one (it renders the sim world)")
-    sim_robot, sim_camera = sim_drivers(world, loaded, seed, time_scale)
-    air = None if url.kind == "sim" else AirRobot(make_robot(url), sim_robot)
-    ext = world.extruder
-    if extruder is not None and ext is not None:
-        ext = AirExtruder(make_extruder(extruder, loaded.profile), ext)
-    profiler, poses = sim_profiler(world, loaded, sim_robot, seed)
+    sim = sim_drivers(world, loaded, seed, time_scale)
+    air = None if url.kind == "sim" else AirRobot(make_robot(url), sim.robot)
+    ext: Extruder | None = sim.extruder
+    if extruder is not None and sim.extruder is not None:
+        ext = AirExtruder(make_extruder(extruder, loaded.profile), sim.extruder)
     if air is not None and scans:
         raise RunError("an air run of a tape scan is not supported: the sim profiler follows the sim robot only")
-    return Devices(guard(air or sim_robot, loaded.profile, speed_scale), sim_camera, world, air, ext, profiler, poses)
+    robot = guard(air or sim.robot, loaded.profile, speed_scale)
+    return Devices(robot, sim.camera, world, air, ext, sim.profiler, sim.pose_stream)
 
 
 def check_vacuum_inputs(robot: Robot, loaded: LoadedRecipe) -> None:
@@ -151,7 +145,7 @@ def check_vacuum_inputs(robot: Robot, loaded: LoadedRecipe) -> None:
             try:
                 robot.digital_input(tool.vacuum_input)
             except CellError as exc:
-                raise DeviceError(f"the vacuum sensor of tool {tool.name!r} cannot be read: {exc}") from None
+                raise DeviceError(f"the vacuum sensor of tool {tool.name!r} cannot be read: {exc}") from exc
 
 
 def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) -> None:
@@ -286,7 +280,8 @@ def _execute(
     if world is not None:
         summary["sim_truth"] = sim_truth(world, loaded, progress.placements)
         if ctx.print_job is not None and world.bed is not None:
-            pt = print_truth(world.bed, ctx.print_job)
+            job = ctx.print_job
+            pt = print_truth(world.bed, job.dmap, job.crossings, job.polylines, job.corrected_at_move)
             summary["sim_truth"]["print"] = pt
             summary["sim_truth"]["map"] = {k: pt["map"][k] for k in ("accuracy", "sensitivity", "specificity")}
             summary["sim_truth"]["line_width_mm_mean"] = pt["line_width_mm_mean"]
@@ -479,7 +474,6 @@ def _resume(
             world = SimWorld.from_json(world_json)
         except (TypeError, ValueError, KeyError, IndexError) as exc:
             raise RunError(f"{run_dir}: damaged checkpoint: its sim world ({type(exc).__name__}: {exc})") from None
-        attach_inspections(world, loaded, int(info.get("seed", 0)))
         for f in world.faults.faults:
             f.fired = True
     scale = float(info.get("speed_scale", 1.0) if speed_scale is None else speed_scale)

@@ -4,6 +4,7 @@
 
     CellError (vision.errors)
     └── DriverError(device=...)            a device failed or refused
+        ├── DeviceError                    a device cannot be built or reached (a bad URL, none given, several down)
         ├── ConnectionLost                 the link to the device dropped (or never came up)
         ├── DriverTimeout                  the device did not answer in time
         ├── ProtocolError(request, reply)  a garbled or unexpected reply
@@ -26,6 +27,11 @@ class DriverError(CellError):
     def __init__(self, message: str, device: str = "") -> None:
         self.device = device
         super().__init__(f"{device}: {message}" if device else message)
+
+
+class DeviceError(DriverError):
+    """A device cannot be built or reached: a bad robot URL, no device given, or (one message listing them
+    all) several devices that failed to connect."""
 
 
 class ConnectionLost(DriverError):

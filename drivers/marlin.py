@@ -1,7 +1,7 @@
 """The extruder board (Marlin-style firmware) over a serial port: :class:`MarlinExtruder`.
 
 Written from the protocol note ``../shared/notes/marlin.md`` (section numbers below are the note's) and
-tested against :class:`drivers.sim.marlin_firmware.MarlinEmulator` on a pseudo-terminal with the real
+tested against :class:`drivers.emulators.marlin_firmware.MarlinEmulator` on a pseudo-terminal with the real
 ``serial.Serial``. ``port`` is a device path (``/dev/ttyACM0``, ``/dev/serial/by-id/...``) or any pyserial
 URL (``socket://host:port``, ``spy:///dev/ttyACM0?file=/tmp/trace.txt`` to capture real traffic, ...).
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.sim.scene import Box, Scene
+from drivers.world.scene import Box, Scene
 from vision.materials import Material
 from vision.poses import pose_from_xyzrpy
 
@@ -36,8 +36,8 @@ def sim_cell(tmp_path, recipe: str = MINI, seed: int = 3, faults: list[str] | No
     """A run context over a fresh simulated cell for ``recipe``: (ctx, world, store)."""
     from cell.run import sim_context
     from cell.runs import RunStore
-    from cell.sim_cell import build_sim
-    from drivers.sim.faults import FaultPlan
+    from drivers.world.build import build_sim
+    from drivers.world.faults import FaultPlan
     from recipes.loader import load_recipe
     from states.context import Progress
 

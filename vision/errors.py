@@ -8,7 +8,7 @@ always passed to ``super().__init__`` so ``str(exc)`` says what is wrong and whe
     │   ├── FrameError              (vision.errors)    a frame file or array is malformed
     │   ├── NoValidDepth            (vision.errors)    a frame has no usable depth where it is needed
     │   └── CalibrationError        (vision.errors)    no board found, a bad residual, a foreign file
-    ├── SceneError                  (drivers.sim.scene) a simulated world description is malformed
+    ├── SceneError                  (drivers.world.scene) a simulated world description is malformed
     ├── DriverError(device=...)     (drivers.errors)   a device failed (later issues)
     └── RecipeError(problems=...)   (recipes.errors)   a recipe, cell profile or materials file is bad
 

@@ -1,1 +1,2 @@
-"""The simulated cell: a small world (table, materials, chessboard) and a D435-like RGB-D renderer."""
+"""The simulated drivers, one module a device: each satisfies its protocol of :mod:`drivers.protocols` over the
+simulated world (:mod:`drivers.world`), as a real driver does over its device."""

@@ -1,4 +1,7 @@
-"""The simulated eye-in-hand D435: renders the world from the camera's real pose on the flange.
+"""The simulated cameras: render the world from the camera's real pose (on the flange, or fixed).
+
+:class:`SimCamera` sees the scene (parts, chessboard); :class:`SimInspectionCamera` an inspection cell's
+draped parts; :class:`SimBedCamera` a printing cell's bed and what was deposited on it.
 
 The frame it returns has ``T_base_cam`` left as identity, as a real camera would: the controller fills
 it in from the robot pose and its own calibration, which may be wrong; the sim renders from the truth.
@@ -10,9 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.sim.render import DepthNoise, Renderer, default_intrinsics
-from drivers.sim.scene import Scene
-from drivers.sim.world import SimWorld
+from drivers.errors import ConnectionLost
+from drivers.world.bed import PrintBed
+from drivers.world.render import DepthNoise, Renderer, default_intrinsics
+from drivers.world.scene import Scene
+from drivers.world.world import SimWorld
 from vision.camera import project
 from vision.frame import Frame
 from vision.poses import invert, transform_points
@@ -76,7 +81,7 @@ class SimCamera:
 
 
 class SimInspectionCamera:
-    """The sim camera of an inspection cell: the draped parts (:mod:`drivers.sim.textile`) rendered with their
+    """The sim camera of an inspection cell: the draped parts (:mod:`drivers.world.textile`) rendered with their
     textiles when one is in view, else the cell as :class:`SimCamera` renders it (the chessboard, for the
     hand-eye calibration), both at the profile's intrinsics. Eye-in-hand, it renders from the camera's real
     pose on the flange; a fixed camera (``T_base_cam``) from where it stands."""
@@ -146,3 +151,67 @@ def as_captured(f: Frame, serial: str, number: int) -> Frame:
         serial=serial,
         frame_number=number,
     )
+
+
+class SimBedCamera:
+    """The eye-in-hand colour camera of a printing cell, seeing the bed (and the chessboard when in view).
+
+    The bed and its deposit are drawn by :meth:`PrintBed.render`; where the chessboard is in view (for
+    calibration) the frame comes from the scene renderer instead, with the bed's plane as its table.
+    """
+
+    serial = "SIM-PRINT-CAM-0001"
+
+    def __init__(self, world, bed: PrintBed, K: np.ndarray, width: int, height: int, seed: int = 0) -> None:
+        self.world, self.bed = world, bed
+        self.K, self.width, self.height = np.asarray(K, float), int(width), int(height)
+        self.seed = seed
+        self.captures = 0
+        self.connected = False
+        self.name = "sim print camera"
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def close(self) -> None:
+        self.connected = False
+
+    def _sees_chessboard(self, T_base_cam: np.ndarray) -> bool:
+        board = self.world.scene.chessboard
+        if board is None:
+            return False
+        from vision.camera import project_from_base
+
+        cols, rows = board.pattern
+        corners = np.array([[0, 0, 0], [cols - 1, 0, 0], [0, rows - 1, 0], [cols - 1, rows - 1, 0]], float)
+        p = (board.T_base_board @ np.column_stack([corners * board.square_mm, np.ones(4)]).T).T[:, :3]
+        uv, z = project_from_base(p, self.K, T_base_cam)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+        return bool(np.all(z > 0) and np.any(inside))
+
+    def capture(self):
+        from drivers.world.render import Renderer
+        from vision.frame import Frame
+
+        if not self.connected:
+            raise ConnectionLost("the camera is not connected", self.name)
+        self.captures += 1
+        T = self.world.T_base_cam()
+        rng = np.random.default_rng([self.seed, self.captures])
+        if self._sees_chessboard(T):
+            r = Renderer(self.world.scene).render(
+                T, K=self.K, width=self.width, height=self.height, seed=self.seed * 7919 + self.captures
+            )
+            color, depth = r.frame.color, r.frame.depth_mm
+        else:
+            color, depth = self.bed.render(self.K, T, self.width, self.height, rng)
+        self.world.clock_s += 1.0 / 30.0
+        return Frame(
+            depth_mm=depth,
+            color=color,
+            K=self.K,
+            T_base_cam=np.eye(4),
+            timestamp=self.world.clock_s,
+            serial=self.serial,
+            frame_number=self.captures,
+        )

@@ -1,35 +1,20 @@
-"""The simulated laser line profiler and pose stream, scanning a simulated tape laid on a tool.
+"""The simulated laser line profiler and pose stream, scanning the simulated tapes of the world.
 
-Ground truth stays here; the controller sees the tape only through the profiles.
+Ground truth stays in the world (:mod:`drivers.world.tape`); the controller sees a tape only through the
+profiles.
 
-- :class:`SimTape`: a tape of ``width_mm`` and ``thickness_mm`` laid along a planned path (a polyline,
-  mm, base frame) on a tool surface (flat at ``tool_z``, optionally sloped and gently curved), a known
-  ``offset_mm`` to the left of the path, its edges waving (``edge_waviness_mm`` over
-  ``waviness_wavelength_mm``, each edge in its own phase, so the width varies by up to twice that), with
-  :class:`TapeDefect` s: a gap (no tape), a doubled stretch (twice the thickness), an in-plane buckle
-  (both edges bulge sideways together over a few mm: a sheared strip, whose width across its local
-  direction narrows by the cosine of its turn, :meth:`SimTape.width_across_at`) and an out-of-plane
-  buckle (the tape lifted). Positions along and across the tape are arc length ``s`` along the planned
-  path and the signed distance ``u`` from it (positive to the left), both in the base x-y plane: the tape
-  lies on the surface below them (exact on a flat tool, a small approximation on a gently curved one).
-  Each edge is a linear ramp ``edge_ramp_mm`` wide centred on the true edge (a prepreg's edge is not a
-  perfect step, and the laser spot has a width), so a profile crosses half the thickness at the edge.
 - :class:`SimProfiler`: the :class:`~drivers.protocols.Profiler` protocol. While started it follows
   the sim robot's motions (``SimRobot.motion_listeners``) and measures a profile every ``1 / rate_hz`` s
   of the sim clock from the sensor's TRUE pose: the TCP pose along the move (position linear, rotation
   slerped, at constant speed between the robot's start and stop settling, :func:`motion_pose`), the
   mounting ``T_tcp_sensor``, and a mechanical vibration the robot does not report (band-limited random,
   ``vibration_um`` RMS along the sensor's z, by default a tenth of that along x and y, no rotation:
-  ``vibration_axes``). Each of the
-  ``points_per_profile`` points along the ``fov_mm`` line casts a ray along the sensor's z against
-  :meth:`SimTape.height` (directly below when the sensor looks straight down; else a 3-step fixed-point
-  march, exact enough for tilts of a few degrees over a gently varying surface); the range gets Gaussian
-  noise (``noise_um``) and is NaN outside ``range_mm``.
+  ``vibration_axes``). Each of the ``points_per_profile`` points along the ``fov_mm`` line casts a ray
+  along the sensor's z against the surface's ``height(x, y)`` (directly below when the sensor looks
+  straight down; else a 3-step fixed-point march, exact enough for tilts of a few degrees over a gently
+  varying surface); the range gets Gaussian noise (``noise_um``) and is NaN outside ``range_mm``.
 - :class:`SimPoseStream`: the :class:`~drivers.protocols.PoseStream` protocol: the robot's REPORTED TCP
   pose (no vibration) every ``1 / rate_hz`` s along the same motions.
-- :func:`build_scan_cell` and :func:`scan_tape`: a small scanning cell (a world, a robot carrying an AFP
-  head whose TCP is the compaction roller, the profiler behind it) and a scan along the tape's path at a
-  standoff, returning the base-frame :class:`~vision.profiles.ProfileRecording`.
 
 Both streams sample on a fixed grid from the sim time they were started at, through motions and pauses
 alike (a real profiler and logger keep running while the arm stands), so a profiler and a pose stream
@@ -40,237 +25,26 @@ that way too).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from drivers.errors import ConnectionLost, DriverError
 from drivers.sim.robot import SETTLE_S, SimRobot
-from drivers.sim.scene import Scene
-from drivers.sim.world import SimTool, SimWorld
-from vision.poses import invert, make_pose, pose_from_xyzrpy
-from vision.profiles import ProfileBatch, ProfileRecording
-from vision.trajectory import interpolate_poses, profile_recording
+from vision.poses import pose_from_xyzrpy
+from vision.profiles import ProfileBatch
+from vision.trajectory import interpolate_poses
 
-DEFECT_KINDS = ("gap", "doubled", "in_plane_buckle", "out_of_plane_buckle")
 #: the profiler's mounting on the AFP head's TCP (the roller; TCP z down, x the direction of travel):
 #: 80 mm behind the roller and 65 mm above it, the laser line across the tape (sensor x = TCP -y)
 DEFAULT_T_TCP_SENSOR = pose_from_xyzrpy([-80.0, 0.0, -65.0, 0.0, 0.0, -90.0])
 
 
-# -- the tape ------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class TapeDefect:
-    """A defect over ``[s_mm, s_mm + length_mm]`` of arc length along the tape's path.
+class Surface(Protocol):
+    """What the profiler's laser lands on: a height ``z = height(x, y)`` (mm, base frame), vectorised."""
 
-    ``amount_mm``: the lateral bulge of an in-plane buckle (positive: to the left), the lift of an
-    out-of-plane buckle; unused by a gap and a doubled stretch. Buckles have a raised-cosine shape:
-    zero at both ends, ``amount_mm`` in the middle.
-    """
-
-    kind: str
-    s_mm: float
-    length_mm: float
-    amount_mm: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.kind not in DEFECT_KINDS:
-            raise ValueError(f"tape defect kind {self.kind!r} is not one of {', '.join(DEFECT_KINDS)}")
-        if not self.length_mm > 0:
-            raise ValueError(f"tape defect {self.kind}: length_mm must be > 0, got {self.length_mm}")
-
-    @property
-    def centre_mm(self) -> float:
-        return self.s_mm + self.length_mm / 2.0
-
-    def inside(self, s: np.ndarray) -> np.ndarray:
-        return (s >= self.s_mm) & (s <= self.s_mm + self.length_mm)
-
-    def bump(self, s: np.ndarray) -> np.ndarray:
-        """The raised cosine: 0 outside and at both ends, 1 in the middle."""
-        f = (s - self.s_mm) / self.length_mm
-        return np.where(self.inside(s), 0.5 * (1.0 - np.cos(2.0 * np.pi * f)), 0.0)
-
-
-@dataclass
-class SimTape:
-    """A tape laid along ``path`` on a tool surface (see the module docstring).
-
-    ``path``: (K, 2) or (K, 3) mm, the planned centre line (its z is not used: the tape lies on the tool).
-    The tool surface is ``tool_z + slope . (x, y) - (kxx dx^2 + kyy dy^2) / 2`` with ``(dx, dy)`` from the
-    path's first point (``tool_curvature_per_mm = (kxx, kyy)``, 1/radius; keep it gentle). The tape lies
-    from ``s = 0`` to the path's end.
-    """
-
-    path: np.ndarray
-    width_mm: float = 25.4
-    thickness_mm: float = 0.18
-    offset_mm: float = 0.0
-    tool_z: float = 0.0
-    tool_slope: tuple[float, float] = (0.0, 0.0)
-    tool_curvature_per_mm: tuple[float, float] = (0.0, 0.0)
-    edge_waviness_mm: float = 0.0
-    waviness_wavelength_mm: float = 150.0
-    edge_ramp_mm: float = 0.05
-    defects: list[TapeDefect] = field(default_factory=list)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        p = np.asarray(self.path, dtype=float)
-        if p.ndim != 2 or p.shape[1] not in (2, 3) or len(p) < 2:
-            raise ValueError(f"tape path must be (K >= 2, 2 or 3) points, got shape {p.shape}")
-        self.path = p
-        self._a = p[:-1, :2]
-        seg = p[1:, :2] - p[:-1, :2]
-        self._len = np.linalg.norm(seg, axis=1)
-        if np.any(self._len < 1e-9):
-            raise ValueError("tape path has a zero-length segment (repeated point)")
-        self._d = seg / self._len[:, None]
-        self._s0 = np.r_[0.0, np.cumsum(self._len)[:-1]]
-        self.defects = list(self.defects)
-        rng = np.random.default_rng([self.seed, 61])
-        self._phase = rng.uniform(0.0, 2.0 * np.pi, 2)  # left, right edge
-
-    # -- geometry ----------------------------------------------------------------------------------
-    @property
-    def length_mm(self) -> float:
-        return float(self._len.sum())
-
-    def surface_z(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Height of the bare tool surface (mm) under base x-y."""
-        x0, y0 = self.path[0, :2]
-        dx, dy = np.asarray(x, float) - x0, np.asarray(y, float) - y0
-        kxx, kyy = self.tool_curvature_per_mm
-        sx, sy = self.tool_slope
-        return self.tool_z + sx * dx + sy * dy - 0.5 * (kxx * dx**2 + kyy * dy**2)
-
-    def along(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length ``s`` along the path and signed distance ``u`` from it (left positive) of base x-y
-        points, each against its nearest path segment (the first and last extended beyond the ends)."""
-        x = np.asarray(x, float)
-        shape = x.shape
-        q = np.stack([x.ravel(), np.asarray(y, float).ravel()], axis=1)  # (n, 2)
-        rel = q[:, None, :] - self._a[None]  # (n, K-1, 2)
-        t = np.einsum("nkj,kj->nk", rel, self._d)  # along each segment, mm
-        u = rel[..., 1] * self._d[None, :, 0] - rel[..., 0] * self._d[None, :, 1]
-        if len(self._len) == 1:
-            return t[:, 0].reshape(shape), u[:, 0].reshape(shape)
-        tc = np.clip(t, 0.0, self._len[None])
-        dist = np.hypot(rel[..., 0] - tc * self._d[None, :, 0], rel[..., 1] - tc * self._d[None, :, 1])
-        k = np.argmin(dist, axis=1)
-        i = np.arange(len(q))
-        lo = np.where(k == 0, -np.inf, 0.0)
-        hi = np.where(k == len(self._len) - 1, np.inf, self._len[k])
-        s = self._s0[k] + np.clip(t[i, k], lo, hi)
-        return s.reshape(shape), u[i, k].reshape(shape)
-
-    def point(self, s: np.ndarray, u: np.ndarray | float = 0.0) -> np.ndarray:
-        """Base-frame points (..., 3) on the tool surface at arc length ``s`` and lateral ``u`` (left)."""
-        s = np.asarray(s, float)
-        u = np.broadcast_to(np.asarray(u, float), s.shape)
-        k = np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1)
-        d = self._d[k]
-        xy = self._a[k] + (s - self._s0[k])[..., None] * d + u[..., None] * np.stack([-d[..., 1], d[..., 0]], -1)
-        return np.concatenate([xy, self.surface_z(xy[..., 0], xy[..., 1])[..., None]], axis=-1)
-
-    def direction(self, s: float) -> np.ndarray:
-        """Unit x-y direction of the path at arc length ``s``."""
-        k = int(np.clip(np.searchsorted(self._s0, s, side="right") - 1, 0, len(self._len) - 1))
-        return self._d[k].copy()
-
-    # -- truth -------------------------------------------------------------------------------------
-    def _lateral(self, s: np.ndarray) -> np.ndarray:
-        """The edges' common lateral shift: the offset and in-plane buckles."""
-        c = np.full(np.shape(s), float(self.offset_mm))
-        for d in self.defects:
-            if d.kind == "in_plane_buckle":
-                c = c + d.amount_mm * d.bump(s)
-        return c
-
-    def _wave(self, s: np.ndarray, side: int) -> np.ndarray:
-        if self.edge_waviness_mm == 0.0:
-            return np.zeros(np.shape(s))
-        return self.edge_waviness_mm * np.sin(2.0 * np.pi * s / self.waviness_wavelength_mm + self._phase[side])
-
-    def left_u(self, s: np.ndarray) -> np.ndarray:
-        """Lateral position (mm, left of the path) of the tape's left edge at arc length ``s``."""
-        s = np.asarray(s, float)
-        return self._lateral(s) + self.width_mm / 2.0 + self._wave(s, 0)
-
-    def right_u(self, s: np.ndarray) -> np.ndarray:
-        """Lateral position (mm, left of the path) of the tape's right edge at arc length ``s``."""
-        s = np.asarray(s, float)
-        return self._lateral(s) - self.width_mm / 2.0 + self._wave(s, 1)
-
-    def width_at(self, s: np.ndarray) -> np.ndarray:
-        """True width (mm) across the path at arc length ``s`` (the nominal width and the edges' waviness)."""
-        return self.left_u(s) - self.right_u(s)
-
-    def width_across_at(self, s: np.ndarray, ds_mm: float = 0.01) -> np.ndarray:
-        """True width (mm) across the tape's LOCAL direction at arc length ``s``: where the centre line turns
-        (an in-plane buckle shifts both edges sideways together, a sheared strip), the lateral width times
-        the cosine of the centre line's angle to the path."""
-        s = np.asarray(s, float)
-        slope = (self.centre_offset_at(s + ds_mm) - self.centre_offset_at(s - ds_mm)) / (2.0 * ds_mm)
-        return self.width_at(s) / np.sqrt(1.0 + slope**2)
-
-    def centre_offset_at(self, s: np.ndarray) -> np.ndarray:
-        """True signed offset (mm, left positive) of the tape's centre from the path at arc length ``s``."""
-        return (self.left_u(s) + self.right_u(s)) / 2.0
-
-    def thickness_at(self, s: np.ndarray) -> np.ndarray:
-        """Height (mm) of the tape's top above the tool at arc length ``s``: 0 in a gap and off the ends,
-        twice the thickness where doubled, lifted in an out-of-plane buckle."""
-        s = np.asarray(s, float)
-        h = np.full(s.shape, float(self.thickness_mm))
-        for d in self.defects:
-            if d.kind == "doubled":
-                h = np.where(d.inside(s), 2.0 * self.thickness_mm, h)
-        for d in self.defects:
-            if d.kind == "out_of_plane_buckle":
-                h = h + d.amount_mm * d.bump(s)
-        for d in self.defects:
-            if d.kind == "gap":
-                h = np.where(d.inside(s), 0.0, h)
-        return np.where((s >= 0.0) & (s <= self.length_mm), h, 0.0)
-
-    def centreline(self, s: np.ndarray) -> np.ndarray:
-        """The tape's true centre line (..., 3) at arc length ``s`` (on the tool surface)."""
-        s = np.asarray(s, float)
-        return self.point(s, self.centre_offset_at(s))
-
-    def edges(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The tape's true left and right edge points (..., 3) at arc length ``s``."""
-        s = np.asarray(s, float)
-        return self.point(s, self.left_u(s)), self.point(s, self.right_u(s))
-
-    def defect_truth(self) -> list[dict]:
-        """Where every defect is: kind, arc length interval and its centre on the true centre line."""
-        out = []
-        for d in self.defects:
-            c = self.centreline(np.array(d.centre_mm))
-            out.append(
-                {
-                    "kind": d.kind,
-                    "s0_mm": d.s_mm,
-                    "s1_mm": d.s_mm + d.length_mm,
-                    "x": float(c[0]),
-                    "y": float(c[1]),
-                    "amount_mm": d.amount_mm,
-                }
-            )
-        return out
-
-    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Height (mm) of the surface the profiler sees (tool plus tape) under base x-y, vectorised."""
-        x = np.asarray(x, float)
-        y = np.asarray(y, float)
-        s, u = self.along(x, y)
-        e = max(self.edge_ramp_mm, 1e-9)
-        inside = np.minimum(self.left_u(s) - u, u - self.right_u(s))
-        cover = np.clip(inside / e + 0.5, 0.0, 1.0)
-        return self.surface_z(x, y) + self.thickness_at(s) * cover
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...
 
 
 # -- following the robot -------------------------------------------------------------------------------
@@ -359,13 +133,14 @@ class _Vibration:
 
 # -- the devices -----------------------------------------------------------------------------------
 class SimProfiler:
-    """A simulated laser line profiler on the sim robot, scanning a :class:`SimTape` (module docstring).
+    """A simulated laser line profiler on the sim robot, scanning a simulated tape (module docstring).
 
-    ``tape`` is anything with a vectorised ``height(x, y) -> z`` (a :class:`SimTape`, or several tapes'
-    highest surface). ``T_tcp_sensor`` is the sensor's TRUE mounting on the robot's TCP (the controller
-    has its own, nominal, copy). ``range_mm``: the measuring range along the sensor's z; ``dropout``: the fraction of
-    points lost at random (NaN). The vibration is ``vibration_um`` RMS times ``vibration_axes`` along the
-    sensor's x, y and z, over ``vibration_band_hz``; it is a displacement only (no rotation).
+    ``tape`` is anything with a vectorised ``height(x, y) -> z`` (:class:`Surface`: a
+    :class:`~drivers.world.tape.SimTape`, or several tapes' highest surface). ``T_tcp_sensor`` is the sensor's
+    TRUE mounting on the robot's TCP (the controller has its own, nominal, copy). ``range_mm``: the measuring
+    range along the sensor's z; ``dropout``: the fraction of points lost at random (NaN). The vibration is
+    ``vibration_um`` RMS times ``vibration_axes`` along the sensor's x, y and z, over ``vibration_band_hz``;
+    it is a displacement only (no rotation).
     """
 
     name = "sim-profiler"
@@ -373,7 +148,7 @@ class SimProfiler:
     def __init__(
         self,
         robot: SimRobot,
-        tape: SimTape,
+        tape: Surface,
         T_tcp_sensor: np.ndarray = DEFAULT_T_TCP_SENSOR,
         rate_hz: float = 100.0,
         points_per_profile: int = 1280,
@@ -508,132 +283,3 @@ class SimPoseStream:
     def _record(self, t: np.ndarray, T_base_tcp: np.ndarray) -> None:
         self._t.append(t)
         self._T.append(T_base_tcp.copy())
-
-
-# -- a scanning cell -----------------------------------------------------------------------------------
-@dataclass
-class ScanCell:
-    """A simulated scanning cell: world, robot (connected), profiler (connected), pose stream and tape."""
-
-    world: SimWorld
-    robot: SimRobot
-    profiler: SimProfiler
-    pose_stream: SimPoseStream
-    tape: SimTape
-
-    def scan(self, standoff_mm: float = 65.0, speed_mm_s: float = 25.0) -> ProfileRecording:
-        return scan_tape(self.robot, self.profiler, self.pose_stream, self.tape, standoff_mm, speed_mm_s)
-
-
-def build_scan_cell(
-    tape: SimTape,
-    T_tcp_sensor: np.ndarray = DEFAULT_T_TCP_SENSOR,
-    seed: int = 0,
-    rate_hz: float = 100.0,
-    pose_rate_hz: float = 50.0,
-    points_per_profile: int = 1280,
-    fov_mm: float = 40.0,
-    noise_um: float = 2.0,
-    vibration_um: float = 30.0,
-    T_flange_tcp: np.ndarray | None = None,
-    workspace: tuple = ((-2000.0, -2000.0, -200.0), (2000.0, 2000.0, 2000.0)),
-    home: Sequence[float] = (0.0, 0.0, 400.0, 180.0, 0.0, 0.0),
-    **profiler_kwargs,
-) -> ScanCell:
-    """A world with the tool surface (the table at ``tape.tool_z``), a robot carrying an ``afp_head`` tool
-    whose TCP is the roller (250 mm from the flange unless ``T_flange_tcp``), and the profiler mounted on it
-    at ``T_tcp_sensor``; the robot stands at ``home`` (``[x, y, z, roll, pitch, yaw]``)."""
-    T_flange_tcp = pose_from_xyzrpy([0.0, 0.0, 250.0, 0.0, 0.0, 0.0]) if T_flange_tcp is None else T_flange_tcp
-    tool = SimTool("afp_head", np.asarray(T_flange_tcp, float), [], None, None)
-    world = SimWorld(
-        scene=Scene(boxes=[], chessboard=None, table_z=float(tape.tool_z)),
-        tools={tool.name: tool},
-        T_flange_cam=np.eye(4),
-        T_base_flange=pose_from_xyzrpy(home) @ invert(tool.T_flange_tcp),
-        active_tool=tool.name,
-    )
-    robot = SimRobot(world, workspace)
-    robot.connect()
-    profiler = SimProfiler(
-        robot,
-        tape,
-        T_tcp_sensor,
-        rate_hz=rate_hz,
-        points_per_profile=points_per_profile,
-        fov_mm=fov_mm,
-        noise_um=noise_um,
-        vibration_um=vibration_um,
-        seed=seed,
-        **profiler_kwargs,
-    )
-    profiler.connect()
-    return ScanCell(world, robot, profiler, SimPoseStream(robot, pose_rate_hz), tape)
-
-
-def scan_poses(
-    tape: SimTape, standoff_mm: float, step_mm: float | None = None, s_range: tuple[float, float] | None = None
-) -> list[np.ndarray]:
-    """Sensor poses ``T_base_sensor`` along the tape's path from arc length ``s_range[0]`` to ``s_range[1]``
-    (default: all of it): looking straight down from ``standoff_mm`` above the tool surface, the laser line
-    (sensor x) across the path pointing left, sensor y along it. Interior vertices take the mean direction
-    of their two segments; on a curved tool the path is cut into pieces of at most ``step_mm`` (default
-    10 mm) so the standoff follows the surface."""
-    curved = any(k != 0.0 for k in tape.tool_curvature_per_mm)
-    step = step_mm if step_mm is not None else (10.0 if curved else np.inf)
-    lo, hi = (0.0, tape.length_mm) if s_range is None else (float(s_range[0]), float(s_range[1]))
-    if not 0.0 <= lo < hi <= tape.length_mm:
-        raise ValueError(f"scan range {lo}..{hi} mm is not within the path's 0..{tape.length_mm:g} mm")
-    s_knots = np.r_[tape._s0, tape.length_mm]
-    inner = s_knots[(s_knots > lo) & (s_knots < hi)]
-    s_all = [lo]
-    for a, b in zip([lo, *inner], [*inner, hi], strict=True):
-        n = max(1, int(np.ceil((b - a) / step))) if np.isfinite(step) else 1
-        s_all += list(np.linspace(a, b, n + 1)[1:])
-    out = []
-    for i, s in enumerate(s_all):
-        at_knot = np.isclose(s, s_knots)
-        if at_knot.any() and 0 < i < len(s_all) - 1 and 0 < int(np.argmax(at_knot)) < len(s_knots) - 1:
-            k = int(np.argmax(at_knot))
-            d = tape._d[k - 1] + tape._d[k]
-            d = d / np.linalg.norm(d)
-        else:
-            d = tape.direction(min(s, tape.length_mm - 1e-9))
-        n_left = np.array([-d[1], d[0], 0.0])
-        y_axis = np.array([d[0], d[1], 0.0])
-        R = np.column_stack([n_left, y_axis, [0.0, 0.0, -1.0]])
-        p = tape.point(np.array(s))
-        out.append(make_pose(R, p + np.array([0.0, 0.0, standoff_mm])))
-    return out
-
-
-def scan_tape(
-    robot: SimRobot,
-    profiler: SimProfiler,
-    pose_stream: SimPoseStream,
-    tape: SimTape,
-    standoff_mm: float = 65.0,
-    speed_mm_s: float = 25.0,
-    approach_speed_mm_s: float = 200.0,
-    T_tcp_sensor: np.ndarray | None = None,
-    margin_mm: float = 1.0,
-) -> ProfileRecording:
-    """Scan the tape from ``margin_mm`` after its path's start to ``margin_mm`` before its end (the laser line
-    lying exactly on a cut end of the tape would see a ragged half tape) and return the base-frame recording.
-
-    The robot first moves (not recording) to the first of :func:`scan_poses`, then the pose stream and the
-    profiler are started, the robot moves through the rest at ``speed_mm_s``, both are stopped, and the
-    profiles within the span of the poses are placed with them (:func:`vision.trajectory.profile_recording`)
-    and the mounting ``T_tcp_sensor`` the controller believes (default: the profiler's true one).
-    """
-    T_tcp_sensor = profiler.T_tcp_sensor if T_tcp_sensor is None else np.asarray(T_tcp_sensor, float)
-    T_sensor_tcp = invert(T_tcp_sensor)
-    poses = scan_poses(tape, standoff_mm, s_range=(margin_mm, tape.length_mm - margin_mm))
-    robot.move_linear(poses[0] @ T_sensor_tcp, approach_speed_mm_s)
-    pose_stream.start()
-    profiler.start()
-    for T in poses[1:]:
-        robot.move_linear(T @ T_sensor_tcp, speed_mm_s)
-    batch = profiler.stop()
-    t_pose, T_pose = pose_stream.stop()
-    batch = batch.between(t_pose[0], t_pose[-1])
-    return profile_recording(batch, t_pose, T_pose, T_tcp_sensor)

@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import ConnectionLost, MotionRefused
-from drivers.sim.world import SimWorld
+from drivers.world.world import SimWorld
 from vision.poses import invert, pose_difference
 
 ROTATION_DEG_S = 90.0  # the wrist turns this fast while the TCP moves

@@ -8,10 +8,11 @@ import pytest
 from helpers import MINI
 
 from cell.cli import main
-from cell.devices import DeviceError, connect_all, parse_robot_url
+from cell.devices import connect_all, parse_robot_url
 from cell.run import check_vacuum_inputs
 from drivers.abb import ABBRobot
-from drivers.sim.rapid_server import RapidServer
+from drivers.emulators.rapid_server import RapidServer
+from drivers.errors import DeviceError
 from recipes.loader import load_recipe
 
 PROFILE = "recipes/cells/sim_abb_irb4600.yaml"

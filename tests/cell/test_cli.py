@@ -8,7 +8,7 @@ import pytest
 from cell.cli import main
 from vision.frame import Frame
 
-SCENE = "drivers/sim/scenes/demo_pickup.yaml"
+SCENE = "drivers/world/scenes/demo_pickup.yaml"
 
 
 @pytest.fixture(scope="module")

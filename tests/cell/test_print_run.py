@@ -93,7 +93,7 @@ def test_under_extrusion_shows_in_the_measured_width(tmp_path):
 
 def test_a_real_extruder_board_feeds_a_simulated_world(tmp_path):
     """--extruder: the Marlin driver drives the firmware emulator on a pty; the sim deposits what it commanded."""
-    from drivers.sim.marlin_firmware import MarlinEmulator
+    from drivers.emulators.marlin_firmware import MarlinEmulator
 
     with MarlinEmulator(time_scale=0.0, residency_s=0.0, banner=False) as board:
         r = run_recipe(MINI_PRINT, sim=True, seed=0, runs_root=tmp_path, frames="none", extruder=board.device)

@@ -8,15 +8,15 @@ from pathlib import Path
 from helpers import MINI
 
 from cell.cli import main
+from drivers.emulators.rapid_server import RapidServer
 from drivers.realsense import RecordingWriter
-from drivers.sim.rapid_server import RapidServer
-from drivers.sim.render import Renderer
-from drivers.sim.scene import load_scene
+from drivers.world.render import Renderer
+from drivers.world.scene import load_scene
 from vision.poses import pose_from_xyzrpy
 
 
 def test_a_production_run_uses_the_real_drivers_and_faults_cleanly(tmp_path, capsys):
-    scene = load_scene("drivers/sim/scenes/demo_pickup.yaml")
+    scene = load_scene("drivers/world/scenes/demo_pickup.yaml")
     frame = Renderer(scene).render(pose_from_xyzrpy([300, 300, 1000, 180, 0, 0]), seed=1).frame
     recording = tmp_path / "cam.db3"
     writer = RecordingWriter(recording, serial="838212070001")

@@ -122,7 +122,7 @@ def test_a_second_signal_does_not_interrupt_the_safing(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_a_stop_signal_mid_print_switches_the_boards_heater_off(tmp_path, sig):
-    from drivers.sim.marlin_firmware import MarlinEmulator
+    from drivers.emulators.marlin_firmware import MarlinEmulator
 
     runs = tmp_path / "runs"
     with MarlinEmulator(time_scale=0.0, residency_s=0.0, banner=False) as board:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.abb import ABBLogger, ABBRobot, format_request, parse_reply, pose_from_wire, pose_to_wire
+from drivers.emulators.rapid_server import RapidServer
 from drivers.errors import ConnectionLost, DriverError, DriverTimeout, MotionRefused, ProtocolError
-from drivers.sim.rapid_server import RapidServer
 from vision.poses import pose_difference, pose_from_xyzrpy
 
 GRIPPER = pose_from_xyzrpy([0, 0, 220, 0, 0, 0])

@@ -15,10 +15,10 @@ from decimal import Decimal
 
 import pytest
 
+from drivers.emulators.marlin_firmware import BUSY_LINE, MarlinEmulator, checksum, numbered
 from drivers.errors import ConnectionLost, DeviceHalted, DeviceReset, DriverError, DriverTimeout, ProtocolError
 from drivers.marlin import MarlinExtruder, parse_temperatures, split_feed
 from drivers.protocols import Extruder
-from drivers.sim.marlin_firmware import BUSY_LINE, MarlinEmulator, checksum, numbered
 
 HELLO = "N0 M110 N0*125"
 FAST_BOARD = {"time_scale": 0.0, "residency_s": 0.0, "boot_s": 0.05}

@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 import pytest
+from makers.rs_recording import SynthCamera, analytic_scene, make_context_device, overview_pose, record, to_z16
 
 from cell.cli import main
 from drivers.errors import ConnectionLost, DriverError, DriverTimeout
 from drivers.realsense import DepthFilters, RealSenseCamera, RecordingWriter, StreamSettings, list_cameras
-from drivers.sim.rs_recording import SynthCamera, analytic_scene, make_context_device, overview_pose, record, to_z16
 from vision.errors import NoValidDepth
 from vision.frame import Frame
 
@@ -125,7 +125,7 @@ def test_a_frame_with_no_depth_is_refused(tmp_path):
 def test_a_live_camera_streams_after_its_warm_up_and_times_out_without_frames():
     cam_spec = SynthCamera(width=848, height=480)
     live = make_context_device(cam_spec)
-    from drivers.sim.rs_recording import render_truth
+    from makers.rs_recording import render_truth
 
     truth = render_truth(analytic_scene("boxes"), overview_pose(), cam_spec)
     z16 = to_z16(truth.depth_mm_in_depth)

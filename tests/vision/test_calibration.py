@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from drivers.sim.render import Renderer, default_intrinsics
-from drivers.sim.scene import Chessboard, Scene
+from drivers.world.render import Renderer, default_intrinsics
+from drivers.world.scene import Chessboard, Scene
 from vision.calibration import (
     ALL_METHODS,
     CALIBRATION_FORMAT,

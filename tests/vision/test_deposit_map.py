@@ -4,7 +4,7 @@ from several poses against the sim's truth, unseen cells, and the projection's g
 import numpy as np
 import pytest
 
-from drivers.sim.printing import PrintBed
+from drivers.world.bed import PrintBed
 from vision.camera import intrinsics
 from vision.deposit_map import DepositMap, GridSpec, segment
 from vision.errors import VisionError

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from helpers import CLADDING, box, looking_down, scene_of
 
-from drivers.sim.layout import random_pickup_scene, score_detections, visible_parts
-from drivers.sim.render import DepthNoise, Renderer
+from drivers.world.layout import random_pickup_scene, score_detections, visible_parts
+from drivers.world.render import DepthNoise, Renderer
 from vision.detect import DetectionParams, detect_materials
 from vision.errors import NoValidDepth
 from vision.frame import Frame

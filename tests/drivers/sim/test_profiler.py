@@ -5,14 +5,9 @@ import pytest
 
 from drivers.errors import ConnectionLost, DriverError
 from drivers.protocols import PoseStream, Profiler
-from drivers.sim.profiler import (
-    DEFAULT_T_TCP_SENSOR,
-    SimTape,
-    TapeDefect,
-    build_scan_cell,
-    motion_pose,
-    scan_poses,
-)
+from drivers.sim.profiler import motion_pose
+from drivers.sim.rig import DEFAULT_T_TCP_SENSOR, build_scan_cell, scan_poses
+from drivers.world.tape import SimTape, TapeDefect
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 from vision.profiles import windows
 from vision.tape import analyse_window

@@ -5,7 +5,7 @@ import pytest
 from helpers import sim_cell
 
 from drivers.errors import ConnectionLost, MotionRefused
-from drivers.sim.world import SimWorld
+from drivers.world.world import SimWorld
 from vision.poses import pose_from_xyzrpy
 
 

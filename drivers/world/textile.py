@@ -5,7 +5,7 @@ A :class:`TextileScene` holds draped parts (:class:`TextilePart`: a flat panel, 
 cylindrical panel, each with a pose) over a table plane. Every pixel's ray is cast analytically against
 the table and each part's surface; colour is the textile's albedo, Lambert-shaded (ambient + diffuse)
 with a little anisotropic fibre sheen; depth, lens blur, colour noise and the D435's depth noise come
-from :class:`~drivers.sim.render.DepthNoise` through :meth:`drivers.sim.render.Renderer.apply_noise`.
+from :class:`~drivers.world.render.DepthNoise` through :meth:`drivers.world.render.Renderer.apply_noise`.
 
 Geometry (part frame, mm). Every shape is a height field ``z = h(x, y)`` over its footprint
 ``|x| <= size_x / 2, |y| <= size_y / 2``, the part origin at the footprint's centre, z up, and ``z = 0``
@@ -68,7 +68,7 @@ ray-surface map (exact to second order on these smooth surfaces), which resolves
 pixels at a silhouette, a part's edge or the dome's rim crease are cast again ray by ray for every sample.
 Where the yarn pitch falls below 2 pixels (far away, grazing), the texture fades to its mean, reaching
 it at 1.2 pixels (a level of detail). The rest of the image (shading, silhouettes) gets the lens blur
-after sampling, as in :mod:`drivers.sim.render`; :meth:`~drivers.sim.render.Renderer.apply_noise` then
+after sampling, as in :mod:`drivers.world.render`; :meth:`~drivers.world.render.Renderer.apply_noise` then
 adds the colour noise and the D435's depth noise (its ``optical_blur_px`` already spent here).
 
 The truth (:meth:`TextileScene.true_field`) gives, for points on a part, the unit normal (pointing up,
@@ -90,8 +90,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from drivers.sim.render import NO_HIT, TABLE_ID, TOP_FACE, CleanView, DepthNoise, Renderer
-from drivers.sim.scene import Scene
+from drivers.world.render import NO_HIT, TABLE_ID, TOP_FACE, CleanView, DepthNoise, Renderer
+from drivers.world.scene import Scene
 from vision.camera import pixel_rays, rays_for_pixels
 from vision.frame import Frame
 from vision.poses import invert, pose_from_xyzrpy, transform_points
@@ -111,7 +111,7 @@ WEAVE_SYSTEMS: dict[str, tuple[tuple[float, float], ...]] = {
 CARBON = ((64.0, 66.0, 72.0), (14.0, 14.0, 16.0), 0.22)
 GLASS = ((228.0, 228.0, 220.0), (120.0, 122.0, 118.0), 0.06)
 
-# Shading as in drivers.sim.render (its _LIGHT, _AMBIENT, _DIFFUSE are private, so copied here).
+# Shading as in drivers.world.render (its _LIGHT, _AMBIENT, _DIFFUSE are private, so copied here).
 DEFAULT_LIGHT = (0.25, 0.35, 1.0)
 _AMBIENT, _DIFFUSE = 0.35, 0.65
 _SHEEN_EXPONENT = 24.0  # Kajiya-Kay exponent of the fibres' anisotropic highlight
@@ -585,6 +585,42 @@ class TextileScene:
         self._inv = [invert(p.T_base_part) for p in self.parts]
         self._noise_renderer = Renderer(Scene(table_z=self.table_z_mm))  # only its apply_noise is used
 
+    def to_json(self) -> dict:
+        """The parts and the table, as JSON (the texture and the field follow from them)."""
+        return {
+            "table_z_mm": self.table_z_mm,
+            "table_albedo": self.table_albedo.tolist(),
+            "parts": [
+                {
+                    "shape": p.shape,
+                    "T_base_part": p.T_base_part.tolist(),
+                    "size_mm": list(p.size_mm),
+                    "textile": dataclasses.asdict(p.textile),
+                    "radius_mm": p.radius_mm,
+                    "height_mm": p.height_mm,
+                }
+                for p in self.parts
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> TextileScene:
+        def spec(t: dict) -> TextileSpec:
+            return TextileSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in t.items()})
+
+        parts = [
+            TextilePart(
+                p["shape"],
+                np.array(p["T_base_part"], float),
+                tuple(p["size_mm"]),
+                spec(p["textile"]),
+                p["radius_mm"],
+                p["height_mm"],
+            )
+            for p in d["parts"]
+        ]
+        return cls(parts, d["table_z_mm"], tuple(d["table_albedo"]))
+
     @property
     def n_systems(self) -> int:
         """Most fibre systems of any part (the width of :meth:`true_field`'s angles)."""
@@ -933,7 +969,7 @@ class TextileScene:
     ) -> Frame:
         """Render an aligned RGB-D :class:`~vision.frame.Frame` from a camera at ``T_base_cam`` (4x4, mm).
 
-        ``noise`` defaults to :class:`DepthNoise` (as :class:`~drivers.sim.render.Renderer` does; pass
+        ``noise`` defaults to :class:`DepthNoise` (as :class:`~drivers.world.render.Renderer` does; pass
         ``DepthNoise.none()`` for ideal images); its draws come from ``rng`` (a generator, a seed, or None
         for seed 0). ``light`` is the direction towards the light, base frame. ``supersample``: the
         texture is the mean of ``supersample**2`` samples a pixel (1: one).

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import serial
 
-from drivers.sim.marlin_firmware import (
+from drivers.emulators.marlin_firmware import (
     BUSY_LINE,
     COLD_EXTRUSION_LINE,
     GARBAGE,
@@ -750,7 +750,8 @@ def test_stop_disconnects_the_host(emu, host):
 
 def test_cli_prints_its_device_serves_and_stops_on_sigterm(tmp_path):
     link = tmp_path / "ttyEXT0"
-    command = [sys.executable, "-m", "drivers.sim.marlin_firmware", "--time-scale", "0", "-v", "--link", str(link)]
+    emulator = "drivers.emulators.marlin_firmware"
+    command = [sys.executable, "-m", emulator, "--time-scale", "0", "-v", "--link", str(link)]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines: list[str] = []

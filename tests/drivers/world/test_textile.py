@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from helpers import looking_down
 
-import drivers.sim.textile as textile
-from drivers.sim.render import NO_HIT, DepthNoise, default_intrinsics
-from drivers.sim.textile import TextilePart, TextileScene, TextileSpec, curved_panel, draped_dome, flat_panel
+import drivers.world.textile as textile
+from drivers.world.render import NO_HIT, DepthNoise, default_intrinsics
+from drivers.world.textile import TextilePart, TextileScene, TextileSpec, curved_panel, draped_dome, flat_panel
 from vision.camera import intrinsics, project_from_base
 from vision.frame import Frame
 from vision.poses import pose_from_xyzrpy

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.sim.rapid_server import (
+from drivers.emulators.rapid_server import (
     GARBAGE,
     IDENTITY_FRAME,
     RapidServer,
@@ -680,7 +680,7 @@ def test_stop_is_idempotent_and_start_twice_is_refused():
 
 
 def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
-    command = [sys.executable, "-m", "drivers.sim.rapid_server", "--port", "0", "--logger-port", "0"]
+    command = [sys.executable, "-m", "drivers.emulators.rapid_server", "--port", "0", "--logger-port", "0"]
     command += ["--accept-delay", "0.01", "--time-scale", "0", "--upstream", "-v"]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -1,4 +1,4 @@
-"""The simulated print bed and extruder: beads deposited along the TCP path, and what a camera sees of them.
+"""The simulated print bed: beads deposited along the TCP path, and what a camera sees of them.
 
 Ground truth stays here; the controller sees the bed only through the camera image.
 
@@ -13,19 +13,18 @@ Ground truth stays here; the controller sees the bed only through the camera ima
 - :meth:`PrintBed.render` draws the bed and the deposit into a colour image from a camera pose, under
   mixed lighting (a daylight gradient and a warm artificial spot, fixed per bed), with lens blur and
   noise. Beads are drawn on the bed plane (their height, about 1 mm, is not modelled in the image).
-- :class:`SimExtruder`: the heater (first-order, with thermal runaway as a fault) and the feed; the
-  filament the host commands is deposited while the robot moves (:meth:`SimExtruder.motion`, called by
-  the sim robot for every move).
+
+The simulated extruder (:class:`drivers.sim.extruder.SimExtruder`) deposits on it as the robot moves; the
+simulated print camera (:class:`drivers.sim.camera.SimBedCamera`) renders it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 
-from drivers.errors import ConnectionLost, DeviceHalted, DriverError
 from vision.poses import invert
 
 BED_RGB = (38, 88, 196)
@@ -60,6 +59,7 @@ class PrintBed:
     shift_mm: np.ndarray = field(default_factory=lambda: np.zeros(2))
     beads: list[Bead] = field(default_factory=list)
     extruded_path_mm: float = 0.0
+    leftovers: int = 0  # strands of earlier prints laid by add_leftovers
 
     def __post_init__(self) -> None:
         self.T_base_bed = np.asarray(self.T_base_bed, float)
@@ -70,6 +70,42 @@ class PrintBed:
         self._rng = np.random.default_rng([self.seed, 31])
         self._drift = 0.0
         self._light = self._lighting()
+
+    # -- saving ------------------------------------------------------------------------------------
+    def to_json(self) -> dict:
+        """The bed as JSON: its parameters, where it has moved, every bead, and its random state (the
+        rasters are redrawn from them)."""
+        return {
+            "T_base_bed": self.T_base_bed.tolist(),
+            "size_mm": list(self.size_mm),
+            "raster_mm": self.raster_mm,
+            "bead_height_mm": self.bead_height_mm,
+            "width_noise": self.width_noise,
+            "gap_probability_per_mm": self.gap_probability_per_mm,
+            "drift_mm_per_m": self.drift_mm_per_m,
+            "seed": self.seed,
+            "shift_mm": self.shift_mm.tolist(),
+            "extruded_path_mm": self.extruded_path_mm,
+            "leftovers": self.leftovers,
+            "beads": [asdict(b) for b in self.beads],
+            "drift": self._drift,
+            "rng": self._rng.bit_generator.state,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> PrintBed:
+        keys = ("raster_mm", "bead_height_mm", "width_noise", "gap_probability_per_mm", "drift_mm_per_m", "seed")
+        bed = cls(np.array(d["T_base_bed"], float), tuple(d["size_mm"]), **{k: d[k] for k in keys})
+        bed.add_leftovers(d["leftovers"])  # the first draws of the bed's generator: the same strands again
+        for b in d["beads"]:
+            bead = Bead(tuple(b["p0"]), tuple(b["p1"]), b["width_mm"], b["line"], b["move"])
+            bed._capsule(bed.new, np.array(bead.p0), np.array(bead.p1), bead.width_mm)
+            bed.beads.append(bead)
+        bed.shift_mm = np.array(d["shift_mm"], float)
+        bed.extruded_path_mm = d["extruded_path_mm"]
+        bed._drift = d["drift"]
+        bed._rng.bit_generator.state = d["rng"]
+        return bed
 
     # -- frames ------------------------------------------------------------------------------------
     def T_base_bed_actual(self) -> np.ndarray:
@@ -152,6 +188,7 @@ class PrintBed:
     def add_leftovers(self, n: int = 6, width_mm: tuple[float, float] = (1.6, 2.8)) -> None:
         """Leftover strands of earlier prints: ``n`` wavy strands lying anywhere on the bed."""
         w_bed, h_bed = self.size_mm
+        self.leftovers += n
         for _ in range(n):
             p = np.array([self._rng.uniform(0.1, 0.9) * w_bed, self._rng.uniform(0.1, 0.9) * h_bed])
             heading = self._rng.uniform(0, 2 * np.pi)
@@ -262,203 +299,3 @@ class PrintBed:
         lengths = np.array([np.hypot(b.p1[0] - b.p0[0], b.p1[1] - b.p0[1]) for b in self.beads])
         widths = np.array([b.width_mm for b in self.beads])
         return float((lengths * widths).sum() / max(lengths.sum(), 1e-9))
-
-
-@dataclass
-class SimExtruder:
-    """The simulated extruder board: heater and feed, depositing on a :class:`PrintBed` as the robot moves.
-
-    ``feed(e_mm, feedrate)`` queues filament; the next robot motion lays it along its path. Faults:
-    ``thermal_runaway`` (the heater halts the board), ``extruder_disconnect`` (the link drops), and
-    ``under_extrusion`` (only a fraction of what is commanded comes out).
-    """
-
-    bed: PrintBed
-    min_extrude_c: float = 170.0
-    heat_tau_s: float = 20.0
-    ambient_c: float = 22.0
-    name: str = "sim-extruder"
-    temperature_c: float = 22.0
-    target_c: float = 0.0
-    pending_mm: float = 0.0
-    fed_mm: float = 0.0
-    under_extrusion: float = 0.0  # fraction missing
-    connected: bool = False
-    halted: str | None = None
-    line: int = 0
-    moves: int = 0  # extruding moves so far (faults count them)
-    clock_s: float = 0.0
-    world: object | None = None  # the sim world whose clock heating advances
-    log: list[str] = field(default_factory=list)
-
-    # -- the Extruder protocol ----------------------------------------------------------------------
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
-
-    def set_temperature(self, target_c: float, wait: bool = False, timeout_s: float = 600.0, progress=None) -> None:
-        self._require()
-        self.target_c = float(target_c)
-        self.log.append(f"target {target_c:g} C")
-        if not wait:
-            return
-        t = 0.0
-        while abs(self.temperature_c - self.target_c) > 1.0 and self.target_c > 0:
-            if t >= timeout_s:
-                from drivers.errors import DriverTimeout
-
-                raise DriverTimeout(
-                    f"nozzle at {self.temperature_c:.1f} C, target {self.target_c:.0f} C after {timeout_s:g} s",
-                    self.name,
-                )
-            self.heat_for(1.0)
-            t += 1.0
-            self.clock_s += 1.0
-            if self.world is not None:
-                self.world.clock_s += 1.0
-            if progress is not None:
-                progress(self.temperature_c, self.target_c)
-        self.temperature_c = self.target_c if self.target_c > 0 else self.temperature_c
-
-    def temperature(self) -> tuple[float, float]:
-        self._require()
-        return self.temperature_c, self.target_c
-
-    def feed(self, length_mm: float, feedrate_mm_s: float) -> None:
-        self._require()
-        if not (np.isfinite(length_mm) and length_mm >= 0 and feedrate_mm_s > 0):
-            raise DriverError(f"feed of {length_mm} mm at {feedrate_mm_s} mm/s refused", self.name)
-        if self.temperature_c < self.min_extrude_c:
-            raise DriverError(
-                f"cold extrusion prevented: the nozzle is at {self.temperature_c:.0f} C "
-                f"(minimum {self.min_extrude_c:g} C)",
-                self.name,
-            )
-        self.pending_mm += float(length_mm)
-
-    def wait_idle(self, timeout_s: float = 120.0) -> None:
-        self._require()
-
-    def safe_off(self) -> None:
-        self.target_c = 0.0
-        self.pending_mm = 0.0
-        self.log.append("safe off: heater off, feed stopped")
-
-    def _faults(self) -> None:
-        plan = getattr(self.world, "faults", None)
-        if plan is None:
-            return
-        for f in plan.faults:
-            if f.fired or f.at != self.moves:
-                continue
-            if f.name == "bed_shift":
-                continue  # after the move's bead is laid: see motion()
-            if f.name == "under_extrusion":
-                f.fired = True
-                self.under_extrusion = f.value
-            elif f.name == "extruder_disconnect":
-                f.fired = True
-                self.connected = False
-                self.pending_mm = 0.0
-            elif f.name == "thermal_runaway":
-                f.fired = True
-                self.halted = "Thermal Runaway, system stopped! Heater_ID: 0"
-                self.target_c = 0.0
-                self.pending_mm = 0.0
-
-    def _require(self) -> None:
-        if self.halted:
-            raise DeviceHalted(f"the extruder board halted: {self.halted}", self.name)
-        if not self.connected:
-            raise ConnectionLost("not connected to the extruder", self.name)
-
-    def heat_for(self, seconds: float) -> None:
-        """Let ``seconds`` of simulated time pass for the heater."""
-        goal = self.target_c if self.target_c > 0 else self.ambient_c
-        self.temperature_c = goal + (self.temperature_c - goal) * float(np.exp(-seconds / self.heat_tau_s))
-
-    def motion(self, p0_base: np.ndarray, p1_base: np.ndarray, duration_s: float) -> None:
-        """The robot moved the nozzle from p0 to p1: lay what was queued (if hot enough)."""
-        self.heat_for(duration_s)
-        if self.pending_mm <= 0:
-            return
-        self.moves += 1
-        self._faults()
-        feed = self.pending_mm * (1.0 - self.under_extrusion)
-        self.pending_mm = 0.0
-        if self.temperature_c < self.min_extrude_c:
-            self.log.append("cold extrusion prevented")
-            return
-        self.fed_mm += feed
-        self.bed.deposit(np.asarray(p0_base, float), np.asarray(p1_base, float), feed, self.line, self.moves)
-        plan = getattr(self.world, "faults", None)
-        for f in plan.faults if plan is not None else []:
-            if f.name == "bed_shift" and not f.fired and f.at == self.moves:
-                f.fired = True
-                self.bed.shift(f.value)  # the bed, and everything on it, moves along base x
-
-
-class SimBedCamera:
-    """The eye-in-hand colour camera of a printing cell, seeing the bed (and the chessboard when in view).
-
-    The bed and its deposit are drawn by :meth:`PrintBed.render`; where the chessboard is in view (for
-    calibration) the frame comes from the scene renderer instead, with the bed's plane as its table.
-    """
-
-    serial = "SIM-PRINT-CAM-0001"
-
-    def __init__(self, world, bed: PrintBed, K: np.ndarray, width: int, height: int, seed: int = 0) -> None:
-        self.world, self.bed = world, bed
-        self.K, self.width, self.height = np.asarray(K, float), int(width), int(height)
-        self.seed = seed
-        self.captures = 0
-        self.connected = False
-        self.name = "sim print camera"
-
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
-
-    def _sees_chessboard(self, T_base_cam: np.ndarray) -> bool:
-        board = self.world.scene.chessboard
-        if board is None:
-            return False
-        from vision.camera import project_from_base
-
-        cols, rows = board.pattern
-        corners = np.array([[0, 0, 0], [cols - 1, 0, 0], [0, rows - 1, 0], [cols - 1, rows - 1, 0]], float)
-        p = (board.T_base_board @ np.column_stack([corners * board.square_mm, np.ones(4)]).T).T[:, :3]
-        uv, z = project_from_base(p, self.K, T_base_cam)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
-        return bool(np.all(z > 0) and np.any(inside))
-
-    def capture(self):
-        from drivers.sim.render import Renderer
-        from vision.frame import Frame
-
-        if not self.connected:
-            raise ConnectionLost("the camera is not connected", self.name)
-        self.captures += 1
-        T = self.world.T_base_cam()
-        rng = np.random.default_rng([self.seed, self.captures])
-        if self._sees_chessboard(T):
-            r = Renderer(self.world.scene).render(
-                T, K=self.K, width=self.width, height=self.height, seed=self.seed * 7919 + self.captures
-            )
-            color, depth = r.frame.color, r.frame.depth_mm
-        else:
-            color, depth = self.bed.render(self.K, T, self.width, self.height, rng)
-        self.world.clock_s += 1.0 / 30.0
-        return Frame(
-            depth_mm=depth,
-            color=color,
-            K=self.K,
-            T_base_cam=np.eye(4),
-            timestamp=self.world.clock_s,
-            serial=self.serial,
-            frame_number=self.captures,
-        )

@@ -53,9 +53,9 @@ speed override of the pendant, and the ``master``/``legacy``/``repo_reorg`` vari
 
 Run it::
 
-    python -m drivers.sim.rapid_server                      # 127.0.0.1:5000, logger on 5001
-    python -m drivers.sim.rapid_server --port 0 --no-logger -v
-    python -m drivers.sim.rapid_server --upstream --time-scale 0.1
+    python -m drivers.emulators.rapid_server                      # 127.0.0.1:5000, logger on 5001
+    python -m drivers.emulators.rapid_server --port 0 --no-logger -v
+    python -m drivers.emulators.rapid_server --upstream --time-scale 0.1
 
 It prints ``listening on HOST:PORT (logger HOST:PORT)`` once bound and runs until SIGINT or SIGTERM.
 In Python::
@@ -1112,9 +1112,9 @@ class RapidServer:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m drivers.sim.rapid_server``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
+    """``python -m drivers.emulators.rapid_server``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
     parser = argparse.ArgumentParser(
-        prog="python -m drivers.sim.rapid_server", description="Emulator of the open_abb RAPID socket server."
+        prog="python -m drivers.emulators.rapid_server", description="Emulator of the open_abb RAPID socket server."
     )
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=5000, help="motion port, 0 = a free port (default 5000)")

@@ -2,8 +2,9 @@
 
 from helpers import MINI
 
-from cell.sim_cell import build_sim, sim_truth
-from drivers.sim.faults import FaultPlan
+from drivers.world.build import build_sim
+from drivers.world.faults import FaultPlan
+from drivers.world.truth import sim_truth
 from recipes.loader import load_recipe
 from states.context import Placement
 from vision.poses import pose_from_xyzrpy

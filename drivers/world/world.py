@@ -17,9 +17,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from drivers.sim.faults import FaultPlan
-from drivers.sim.layout import random_pickup_scene, tinted_color
-from drivers.sim.scene import Box, Chessboard, Scene
+from drivers.world.bed import PrintBed
+from drivers.world.faults import FaultPlan
+from drivers.world.layout import random_pickup_scene, tinted_color
+from drivers.world.scene import Box, Chessboard, Scene
+from drivers.world.tape import SimTape
+from drivers.world.textile import TextileScene
 from vision.poses import invert, pose_from_xyzrpy, transform_points, yaw_deg
 
 #: How far (mm) a cup may be above a top face and still grip, and how far the tool's spring gives.
@@ -64,10 +67,9 @@ class SimWorld:
     releases: list[Release] = field(default_factory=list)
     faults: FaultPlan = field(default_factory=FaultPlan)
     log: list[str] = field(default_factory=list)
-    bed: object | None = None  # a printing cell's PrintBed (drivers.sim.printing); not saved with the world
-    extruder: object | None = None  # its SimExtruder
-    textile: object | None = None  # an inspection cell's draped parts (drivers.sim.textile); not saved either
-    tapes: list = field(default_factory=list)  # placed tapes a profiler scans (drivers.sim.profiler.SimTape)
+    bed: PrintBed | None = None  # a printing cell's bed, and what has been printed on it
+    textile: TextileScene | None = None  # an inspection cell's draped parts
+    tapes: list[SimTape] = field(default_factory=list)  # laid tapes a profiler scans
 
     # -- queries ----------------------------------------------------------------------------------
     @property
@@ -208,6 +210,9 @@ class SimWorld:
             "grasps": self.grasps,
             "releases": [{"part": r.part, "T": r.T_base_part.tolist(), "time_s": r.time_s} for r in self.releases],
             "faults": self.faults.to_json(),
+            "bed": None if self.bed is None else self.bed.to_json(),
+            "textile": None if self.textile is None else self.textile.to_json(),
+            "tapes": [t.to_json() for t in self.tapes],
         }
 
     @classmethod
@@ -241,6 +246,9 @@ class SimWorld:
             grasps=d["grasps"],
             releases=[Release(r["part"], np.array(r["T"]), r["time_s"]) for r in d["releases"]],
             faults=FaultPlan.from_json(d["faults"]),
+            bed=None if d.get("bed") is None else PrintBed.from_json(d["bed"]),
+            textile=None if d.get("textile") is None else TextileScene.from_json(d["textile"]),
+            tapes=[SimTape.from_json(t) for t in d.get("tapes", [])],
         )
 
 

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from drivers.sim.layout import random_pickup_scene
-from drivers.sim.scene import SceneError, load_scene, scene_from_dict
+from drivers.world.layout import random_pickup_scene
+from drivers.world.scene import SceneError, load_scene, scene_from_dict
 
 
 def test_demo_scene_loads_with_materials_and_board():
-    scene = load_scene("drivers/sim/scenes/demo_pickup.yaml")
+    scene = load_scene("drivers/world/scenes/demo_pickup.yaml")
     assert len(scene.boxes) == 7
     assert scene.boxes[0].size == (300.0, 100.0, 20.0)
     assert scene.chessboard is not None and scene.chessboard.pattern == (9, 6)

@@ -3,8 +3,8 @@
 What it is for
 --------------
 The RealSense driver is tested through the unmodified ``rs.pipeline`` code path. This module gives it
-something to play: :func:`record` renders a :class:`~drivers.sim.scene.Scene` with the project's
-ray-casting renderer (:class:`drivers.sim.render.Renderer`) and records it through pyrealsense2's own
+something to play: :func:`record` renders a :class:`~drivers.world.scene.Scene` with the project's
+ray-casting renderer (:class:`drivers.world.render.Renderer`) and records it through pyrealsense2's own
 ``software_device`` + ``rs.recorder``, so playback with
 ``cfg.enable_device_from_file(path, repeat_playback=False)`` behaves like a file from a real D435:
 a depth sensor ("Stereo Module", Z16, ``depth_units`` and ``stereo_baseline`` options), a colour sensor
@@ -93,8 +93,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.sim.render import CleanView, DepthNoise, Renderer
-from drivers.sim.scene import Box, Scene, material_color
+from drivers.world.render import CleanView, DepthNoise, Renderer
+from drivers.world.scene import Box, Scene, material_color
 from vision.camera import D435_COLOR_1280x720, intrinsics
 from vision.poses import is_rigid, pose_from_xyzrpy
 
@@ -495,7 +495,7 @@ def record(
     ``T_base_cam`` is the colour camera's pose (4x4, mm, OpenCV camera frame); the depth image is
     rendered from ``T_base_cam @ camera.T_color_depth``. Without ``noise_seed`` every frame holds the
     same noise-free images (``truth.depth_z16``, ``truth.color``); with it, each frame gets its own draw
-    of the renderer's D435 noise (:class:`~drivers.sim.render.DepthNoise`: depth noise, stereo shadow,
+    of the renderer's D435 noise (:class:`~drivers.world.render.DepthNoise`: depth noise, stereo shadow,
     edge dropouts and flying pixels, 1 % holes; colour blur and grain), reproducibly from the seed.
     ``compress`` is the recorder's lossless zstd compression. An existing file at ``path`` is replaced.
     The file is complete and closed when this returns.

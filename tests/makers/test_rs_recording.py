@@ -16,13 +16,11 @@ import sys
 from dataclasses import dataclass, field
 
 import cv2
+import makers.rs_recording as rsr
 import numpy as np
 import pytest
 import yaml
-
-import drivers.sim.rs_recording as rsr
-from drivers.sim.render import NO_HIT, TABLE_ID
-from drivers.sim.rs_recording import (
+from makers.rs_recording import (
     SynthCamera,
     analytic_scene,
     make_context_device,
@@ -30,6 +28,8 @@ from drivers.sim.rs_recording import (
     record,
     render_truth,
 )
+
+from drivers.world.render import NO_HIT, TABLE_ID
 from vision.camera import base_height_map
 
 rs = pytest.importorskip("pyrealsense2")

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers.sim.scene import Scene
+from drivers.world.scene import Scene
 from vision.camera import D435_BASELINE_MM, D435_COLOR_1280x720, intrinsics, project, rays_for_pixels
 from vision.frame import Frame
 from vision.poses import invert, transform_points
@@ -85,6 +85,18 @@ def default_intrinsics() -> tuple[np.ndarray, int, int]:
     """The D435 colour camera at 1280x720: ``(K, width, height)``."""
     c = D435_COLOR_1280x720
     return intrinsics(c["fx"], c["fy"], c["cx"], c["cy"]), int(c["width"]), int(c["height"])
+
+
+def sim_intrinsics(width: int | None = None, height: int | None = None, fx: float | None = None):
+    """The sim camera's ``(K, width, height)``: the D435's colour camera at 1280x720, or at another size its
+    field of view (or the focal length ``fx``, px), square pixels, the principal point at the image centre
+    (``(w - 1) / 2``, ``(h - 1) / 2``: pixel centres are at integers)."""
+    K, w0, h0 = default_intrinsics()
+    w, h = int(width or w0), int(height or h0)
+    if fx is None and (w, h) == (w0, h0):
+        return K, w, h
+    f = float(fx) if fx is not None else K[0, 0] * w / w0
+    return intrinsics(f, f, (w - 1) / 2.0, (h - 1) / 2.0), w, h
 
 
 @dataclass

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from helpers import box, looking_down, scene_of
 
-from drivers.sim.render import NO_HIT, TABLE_ID, TOP_FACE, DepthNoise, Renderer
-from drivers.sim.scene import Chessboard, Scene
+from drivers.world.render import NO_HIT, TABLE_ID, TOP_FACE, DepthNoise, Renderer
+from drivers.world.scene import Chessboard, Scene
 from vision.camera import base_height_map, project_from_base
 from vision.poses import pose_from_xyzrpy
 

@@ -72,7 +72,7 @@ idle timeouts, M110 without N reporting ``Line:`` (2.1.3+), sensor noise, baud-r
 
 Run it::
 
-    python -m drivers.sim.marlin_firmware --time-scale 0.1 -v
+    python -m drivers.emulators.marlin_firmware --time-scale 0.1 -v
 
 It prints ``device /dev/pts/N`` once the pty exists and runs until SIGINT or SIGTERM. In Python::
 
@@ -1449,9 +1449,9 @@ def _corrupt(line: bytearray) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m drivers.sim.marlin_firmware``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
+    """``python -m drivers.emulators.marlin_firmware``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
     parser = argparse.ArgumentParser(
-        prog="python -m drivers.sim.marlin_firmware",
+        prog="python -m drivers.emulators.marlin_firmware",
         description="Emulator of the extruder board's Marlin firmware on a pseudo-terminal.",
     )
     parser.add_argument("--time-scale", type=float, default=1.0, help="wall seconds per firmware second (0 = instant)")

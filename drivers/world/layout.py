@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers.sim.render import TOP_FACE, Render
-from drivers.sim.scene import Box, Chessboard, Scene, material_color
+from drivers.world.render import TOP_FACE, Render
+from drivers.world.scene import Box, Chessboard, Scene, material_color
 from vision.camera import project
 from vision.poses import (
     axis_angle_difference_deg,
