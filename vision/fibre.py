@@ -121,7 +121,20 @@ def _analyse(
 ) -> list[FibreResult]:
     """The fibre systems of every patch of a stack of gradients (E, h, w)."""
     hist, s2, c2, energy = _histograms(gx, gy, smooth_bins, weight)
-    e = hist.shape[0]
+    cand = _peak_candidates(hist, min_fraction, min_separation_deg, min_contrast, min_prominence)
+    kept = _separated_peaks(hist, cand, max_systems, min_separation_deg)
+    pr = np.array([r for r in range(len(kept)) for _ in kept[r]], dtype=np.int64)
+    pc = np.array([c for r in range(len(kept)) for c in kept[r]], dtype=np.int64)
+    angles = _refined_angles(s2, c2, energy, pr, pc, min_separation_deg, refine_window_deg)
+    n = np.array([len(k) for k in kept])
+    confidence = _confidence(hist, pr, pc, n, min_separation_deg)
+    return _results(n, angles, hist[pr, pc], confidence)
+
+
+def _peak_candidates(
+    hist: np.ndarray, min_fraction: float, min_separation_deg: float, min_contrast: float, min_prominence: float
+) -> np.ndarray:
+    """Which bins of histograms (E, BINS) are peaks: high enough, prominent enough, in a textured patch (E, BINS)."""
     top = hist.max(axis=1)
     textured = (top > 0) & (top >= min_contrast / BINS)
     # candidate peaks: circular local maxima above the fraction of their histogram's highest
@@ -136,16 +149,24 @@ def _analyse(
     right = np.roll(centred, -(half_reach + 1), axis=1)  # min over [c + 1, c + 2r + 1]
     prominence = hist - np.maximum(left, right)
     cand &= prominence >= min_prominence * np.max(np.where(cand, prominence, 0.0), axis=1, keepdims=True)
+    return cand
+
+
+def _separated_peaks(hist: np.ndarray, cand: np.ndarray, max_systems: int, min_separation_deg: float):
+    """Per patch, the bins of its highest candidate peaks (at most ``max_systems``, ``min_separation_deg`` apart)."""
     rows, cols = np.nonzero(cand)
     order = np.lexsort((-hist[rows, cols], rows))  # by patch, highest first
     sep_bins = min_separation_deg * BINS / 180.0
-    kept: list[list[int]] = [[] for _ in range(e)]
+    kept: list[list[int]] = [[] for _ in range(hist.shape[0])]
     for r, c in zip(rows[order].tolist(), cols[order].tolist(), strict=True):
         mine = kept[r]
         if len(mine) < max_systems and all(min(abs(c - j), BINS - abs(c - j)) >= sep_bins for j in mine):
             mine.append(c)
-    pr = np.array([r for r in range(e) for _ in kept[r]], dtype=np.int64)
-    pc = np.array([c for r in range(e) for c in kept[r]], dtype=np.int64)
+    return kept
+
+
+def _refined_angles(s2, c2, energy, pr: np.ndarray, pc: np.ndarray, min_separation_deg: float, refine_window_deg):
+    """The fibre direction (deg, (-90, 90]) of each peak (P,) at bin ``pc`` of patch ``pr``, from its gradients."""
     # each peak refined by the structure tensor of the gradients that voted close to it: their dominant
     # axial orientation in closed form (a wider window lets the other systems' and the crossings'
     # gradients pull the estimate to one side)
@@ -161,17 +182,23 @@ def _analyse(
     refined = 0.5 * np.degrees(
         np.arctan2((s2[pr[:, None], idx] * keep).sum(axis=1), (c2[pr[:, None], idx] * keep).sum(axis=1))
     )
-    angles = _wrap90(refined + 90.0)  # fibres run across their gradients
-    heights = hist[pr, pc]
-    # confidence: how much of the gradient energy the peaks explain, against a flat histogram
+    return _wrap90(refined + 90.0)  # fibres run across their gradients
+
+
+def _confidence(hist: np.ndarray, pr: np.ndarray, pc: np.ndarray, n: np.ndarray, min_separation_deg: float):
+    """Per patch (E,), 0-1: how much of the histogram its ``n`` (E,) peaks explain, against a flat histogram."""
+    e = hist.shape[0]
     span = np.round(np.arange(-min_separation_deg / 2, min_separation_deg / 2) * BINS / 180.0).astype(np.int64)
     explained = np.bincount(pr, hist[pr[:, None], (pc[:, None] + span[None, :]) % BINS].sum(axis=1), e)
-    n = np.array([len(k) for k in kept])
     flat = n * min_separation_deg / 180.0
-    confidence = np.clip((explained - flat) / np.maximum(1.0 - flat, 1e-9), 0.0, 1.0)
+    return np.clip((explained - flat) / np.maximum(1.0 - flat, 1e-9), 0.0, 1.0)
+
+
+def _results(n: np.ndarray, angles: np.ndarray, heights: np.ndarray, confidence: np.ndarray) -> list[FibreResult]:
+    """One :class:`FibreResult` a patch, from its ``n`` (E,) peaks' angles and heights (P,, patch by patch)."""
     out: list[FibreResult] = []
     at = 0
-    for r in range(e):
+    for r in range(len(n)):
         k = n[r]
         if k == 0:
             out.append(FibreResult(0, (), 0.0))

@@ -110,6 +110,27 @@ def surface_mesh(
     >>> len(m), np.round(m.normals[0], 3).tolist()
     (100, [0.0, -0.5, 0.866])
     """
+    pts, (x0, y0, x1, y1) = _space_of_interest(points, element_mm, box, min_points)
+    e = float(element_mm)
+    nx = max(1, int(np.ceil((x1 - x0) / e - 1e-9)))
+    ny = max(1, int(np.ceil((y1 - y0) / e - 1e-9)))
+    k, dx, dy, zk = _trimmed_node_points(pts, x0, y0, e, nx, ny, trim_sigma)
+    zn = _node_plane_heights(k, dx, dy, zk, (nx + 1) * (ny + 1), min_points)
+    gx, gy = np.meshgrid(x0 + e * np.arange(nx + 1), y0 + e * np.arange(ny + 1))
+    nodes = np.column_stack([gx.ravel(), gy.ravel(), zn])
+    quads, ij = _grid_elements(pts, nodes, x0, y0, e, nx, ny, min_points)
+    # renumber the nodes that are used
+    used, inverse = np.unique(quads, return_inverse=True)
+    nodes = nodes[used]
+    quads = inverse.reshape(-1, 4)
+    c = nodes[quads]
+    normals = np.cross(c[:, 2] - c[:, 0], c[:, 3] - c[:, 1])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return SurfaceMesh(e, nodes, quads, c.mean(axis=1), normals, ij)
+
+
+def _space_of_interest(points, element_mm: float, box: tuple | None, min_points: int):
+    """The finite points (N, 3) in ``box`` and the grid's xy extent ``(x0, y0, x1, y1)``, mm; checks the sizes."""
     pts = np.asarray(points, float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if element_mm <= 0:
@@ -122,10 +143,11 @@ def surface_mesh(
         (x0, y0), (x1, y1) = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
     if len(pts) < 3 * min_points:
         raise VisionError(f"surface_mesh: too few points to mesh ({len(pts)} in the space of interest)")
-    e = float(element_mm)
-    nx = max(1, int(np.ceil((x1 - x0) / e - 1e-9)))
-    ny = max(1, int(np.ceil((y1 - y0) / e - 1e-9)))
-    # node heights: points within half an element of a node (its dual cell)
+    return pts, (x0, y0, x1, y1)
+
+
+def _trimmed_node_points(pts: np.ndarray, x0, y0, e: float, nx: int, ny: int, trim_sigma: float):
+    """Points within half an element of a grid node, less outliers: node index (K,), dx, dy from it, z (K,), mm."""
     ni = np.round((pts[:, 0] - x0) / e).astype(int)
     nj = np.round((pts[:, 1] - y0) / e).astype(int)
     inside = (ni >= 0) & (ni <= nx) & (nj >= 0) & (nj <= ny)
@@ -137,12 +159,16 @@ def surface_mesh(
         mean = np.bincount(key, z, size) / cnt
         sd = np.sqrt(np.maximum(np.bincount(key, z * z, size) / cnt - mean**2, 0.0))
     keep = np.abs(z - mean[key]) <= np.maximum(trim_sigma * sd[key], 1.0)
-    # a plane through each node's points, evaluated at the node: unbiased also where the points lie on
-    # one side of it only (the border of the footprint, the edge of a hole)
     k = key[keep]
     dx = pts[inside, 0][keep] - (x0 + e * (k % (nx + 1)))
     dy = pts[inside, 1][keep] - (y0 + e * (k // (nx + 1)))
-    zk = z[keep]
+    return k, dx, dy, z[keep]
+
+
+def _node_plane_heights(k: np.ndarray, dx: np.ndarray, dy: np.ndarray, zk: np.ndarray, size: int, min_points: int):
+    """Per node (size,), the height (mm, NaN without enough points) at it of the least-squares plane of its points."""
+    # a plane through each node's points, evaluated at the node: unbiased also where the points lie on
+    # one side of it only (the border of the footprint, the edge of a hole)
     cnt = np.bincount(k, minlength=size).astype(float)
     terms = (dx, dy, dx * dx, dx * dy, dy * dy, zk, zk * dx, zk * dy)
     sx, sy, sxx, sxy, syy, sz, szx, szy = (np.bincount(k, t, size) for t in terms)
@@ -151,9 +177,11 @@ def surface_mesh(
     good = (cnt >= min_points) & (np.abs(np.linalg.det(A)) > 1e-9 * np.maximum(cnt, 1.0) ** 3)
     zn = np.full(size, np.nan)
     zn[good] = np.linalg.solve(A[good], b[good][..., None])[:, 0, 0]
-    gx, gy = np.meshgrid(x0 + e * np.arange(nx + 1), y0 + e * np.arange(ny + 1))
-    nodes = np.column_stack([gx.ravel(), gy.ravel(), zn])
-    # elements: squares with four nodes and enough points of their own
+    return zn
+
+
+def _grid_elements(pts: np.ndarray, nodes: np.ndarray, x0, y0, e: float, nx: int, ny: int, min_points: int):
+    """The grid squares with four node heights and ``min_points`` points: node indices (E, 4), cells (E, 2)."""
     ci = np.floor((pts[:, 0] - x0) / e).astype(int)
     cj = np.floor((pts[:, 1] - y0) / e).astype(int)
     ok = (ci >= 0) & (ci < nx) & (cj >= 0) & (cj < ny)
@@ -166,11 +194,4 @@ def surface_mesh(
     quads, ij = quads[valid], np.stack([ii, jj], axis=1)[valid]
     if not len(quads):
         raise VisionError("surface_mesh: no element has data at its four corners")
-    # renumber the nodes that are used
-    used, inverse = np.unique(quads, return_inverse=True)
-    nodes = nodes[used]
-    quads = inverse.reshape(-1, 4)
-    c = nodes[quads]
-    normals = np.cross(c[:, 2] - c[:, 0], c[:, 3] - c[:, 1])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return SurfaceMesh(e, nodes, quads, c.mean(axis=1), normals, ij)
+    return quads, ij

@@ -7,7 +7,7 @@ Ground truth stays here, in the sim: the controller only ever sees frames. Tests
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -57,67 +57,84 @@ def random_pickup_scene(
     the same seed.
     """
     rng = np.random.default_rng(seed)
-    x0, y0, x1, y1 = area
-    boxes: list[Box] = []
-    floor: list[tuple] = []  # footprints of parts on the table
-    tops: list[int] = []  # indices of parts with nothing on them yet
-    level: list[int] = []  # 1 for a part on the table, 2 on one part, ...
-    pile: list[int] = []  # index into floor of the pile each part belongs to
+    piles = _Piles()
     sequence = list(names) if names is not None else None
     kinds = sorted(materials)
     for i in range(len(sequence) if sequence is not None else n_parts):
         name = sequence[i] if sequence is not None else kinds[int(rng.integers(len(kinds)))]
-        length, width, thick = materials[name]
-        placed = False
         # piles hold one material, as stock is delivered (a short module is never buried under long ones)
-        stackable = [k for k in tops if level[k] < max_stack and boxes[k].material == name]
+        stackable = [k for k in piles.tops if piles.level[k] < max_stack and piles.boxes[k].material == name]
         if stackable and rng.random() < stack_probability:
-            # on top of a part with nothing on it yet: turned by up to 8 degrees, its centre within
-            # the middle of the support (so it rests stably), overhanging it where it is larger
-            k = stackable[int(rng.integers(len(stackable)))]
-            sup = boxes[k]
-            yaw_sup = yaw_deg(sup.T_base_box)
-            local = rng.uniform(-1, 1, 2) * [0.2 * sup.size[0], 0.2 * sup.size[1]]
-            c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
-            yaw = yaw_sup + rng.uniform(-8, 8)
-            fp = _footprint(c[0], c[1], yaw, length, width, gap_mm / 2)
-            # an overhang must not reach over the next pile
-            if not any(_overlaps(fp, other) for j, other in enumerate(floor) if j != pile[k]):
-                T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw])
-                boxes.append(Box((length, width, thick), T, tinted_color(name, rng), name, f"part{i}"))
-                tops.remove(k)
-                tops.append(len(boxes) - 1)
-                level.append(level[k] + 1)
-                pile.append(pile[k])
-                placed = True
-        if placed:
+            if _stack_part(piles, rng, stackable, name, materials[name], f"part{i}", gap_mm):
+                continue
+        _lay_part(piles, rng, name, materials[name], f"part{i}", area, gap_mm, table_z, chessboard, yaw_range_deg)
+    return Scene(boxes=piles.boxes, chessboard=chessboard, table_z=table_z, materials=dict(materials))
+
+
+@dataclass
+class _Piles:
+    """A layout being built: the parts, and how they are piled."""
+
+    boxes: list[Box] = field(default_factory=list)
+    floor: list[tuple] = field(default_factory=list)  # footprints of parts on the table
+    tops: list[int] = field(default_factory=list)  # indices of parts with nothing on them yet
+    level: list[int] = field(default_factory=list)  # 1 for a part on the table, 2 on one part, ...
+    pile: list[int] = field(default_factory=list)  # index into floor of the pile each part belongs to
+
+
+def _stack_part(piles: _Piles, rng: np.random.Generator, stackable: list[int], name: str, size, label: str, gap_mm):
+    """Put a part (``size`` (3,) mm) on one of the ``stackable`` parts at random; whether it found room there."""
+    length, width, thick = size
+    # on top of a part with nothing on it yet: turned by up to 8 degrees, its centre within
+    # the middle of the support (so it rests stably), overhanging it where it is larger
+    k = stackable[int(rng.integers(len(stackable)))]
+    sup = piles.boxes[k]
+    yaw_sup = yaw_deg(sup.T_base_box)
+    local = rng.uniform(-1, 1, 2) * [0.2 * sup.size[0], 0.2 * sup.size[1]]
+    c = transform_points(sup.T_base_box, [local[0], local[1], sup.size[2]])
+    yaw = yaw_sup + rng.uniform(-8, 8)
+    fp = _footprint(c[0], c[1], yaw, length, width, gap_mm / 2)
+    # an overhang must not reach over the next pile
+    if any(_overlaps(fp, other) for j, other in enumerate(piles.floor) if j != piles.pile[k]):
+        return False
+    T = pose_from_xyzrpy([c[0], c[1], c[2], 0, 0, yaw])
+    piles.boxes.append(Box((length, width, thick), T, tinted_color(name, rng), name, label))
+    piles.tops.remove(k)
+    piles.tops.append(len(piles.boxes) - 1)
+    piles.level.append(piles.level[k] + 1)
+    piles.pile.append(piles.pile[k])
+    return True
+
+
+def _lay_part(piles: _Piles, rng, name: str, size, label: str, area, gap_mm, table_z, chessboard, yaw_range_deg):
+    """Lay a part (``size`` (3,) mm) on the table at a random free place in ``area``, if 200 tries find one."""
+    length, width, thick = size
+    x0, y0, x1, y1 = area
+    for _ in range(200):
+        yaw = rng.uniform(-yaw_range_deg, yaw_range_deg)
+        half = 0.5 * np.hypot(length, width)
+        # the centre keeps the whole part in the area whatever its yaw (or sits mid-area if it can't)
+        x = rng.uniform(x0 + half, x1 - half) if x1 - x0 > 2 * half else (x0 + x1) / 2
+        y = rng.uniform(y0 + half, y1 - half) if y1 - y0 > 2 * half else (y0 + y1) / 2
+        fp = _footprint(x, y, yaw, length, width, gap_mm / 2)
+        if any(_overlaps(fp, other) for other in piles.floor):
             continue
-        for _ in range(200):
-            yaw = rng.uniform(-yaw_range_deg, yaw_range_deg)
-            half = 0.5 * np.hypot(length, width)
-            # the centre keeps the whole part in the area whatever its yaw (or sits mid-area if it can't)
-            x = rng.uniform(x0 + half, x1 - half) if x1 - x0 > 2 * half else (x0 + x1) / 2
-            y = rng.uniform(y0 + half, y1 - half) if y1 - y0 > 2 * half else (y0 + y1) / 2
-            fp = _footprint(x, y, yaw, length, width, gap_mm / 2)
-            if any(_overlaps(fp, other) for other in floor):
-                continue
-            if chessboard is not None and _overlaps(fp, _board_footprint(chessboard, gap_mm / 2)):
-                continue
-            floor.append(fp)
-            boxes.append(
-                Box(
-                    (length, width, thick),
-                    pose_from_xyzrpy([x, y, table_z, 0, 0, yaw]),
-                    tinted_color(name, rng),
-                    name,
-                    f"part{i}",
-                )
+        if chessboard is not None and _overlaps(fp, _board_footprint(chessboard, gap_mm / 2)):
+            continue
+        piles.floor.append(fp)
+        piles.boxes.append(
+            Box(
+                (length, width, thick),
+                pose_from_xyzrpy([x, y, table_z, 0, 0, yaw]),
+                tinted_color(name, rng),
+                name,
+                label,
             )
-            tops.append(len(boxes) - 1)
-            level.append(1)
-            pile.append(len(floor) - 1)
-            break
-    return Scene(boxes=boxes, chessboard=chessboard, table_z=table_z, materials=dict(materials))
+        )
+        piles.tops.append(len(piles.boxes) - 1)
+        piles.level.append(1)
+        piles.pile.append(len(piles.floor) - 1)
+        return
 
 
 def _board_footprint(board: Chessboard, grow: float):

@@ -190,6 +190,35 @@ class _Solid:
         return out
 
 
+def _slab_entries(o: np.ndarray, d: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slab test, box frame, of rays ``o + t d`` (d (M, 3)) on box ``|x| <= half``: t in, t out, entry axis (M,)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_d = 1.0 / d
+        t1 = (-half - o) * inv_d
+        t2 = (half - o) * inv_d
+    tmin_axes = np.minimum(t1, t2)
+    tmax_axes = np.maximum(t1, t2)
+    # rays parallel to a slab: inside it -> (-inf, inf), outside -> empty
+    parallel = d == 0
+    if np.any(parallel):
+        inside = np.abs(o)[None, :] <= half[None, :]
+        tmin_axes = np.where(parallel, np.where(inside, -np.inf, np.inf), tmin_axes)
+        tmax_axes = np.where(parallel, np.where(inside, np.inf, -np.inf), tmax_axes)
+    axis = np.argmax(tmin_axes, axis=1)
+    tmin = np.take_along_axis(tmin_axes, axis[:, None], axis=1)[:, 0]
+    tmax = np.min(tmax_axes, axis=1)
+    return tmin, tmax, axis
+
+
+def _shade(solid: _Solid, local: np.ndarray, axis: np.ndarray, sign: np.ndarray, face: np.ndarray) -> np.ndarray:
+    """Lambert-shaded colour (M, 3) of hits at box-frame ``local`` (M, 3), face normals ``sign`` (M,) * ``axis``."""
+    normal_local = np.zeros((axis.size, 3))
+    normal_local[np.arange(axis.size), axis] = sign
+    normal_base = normal_local @ solid.T[:3, :3].T
+    shade = _AMBIENT + _DIFFUSE * np.clip(normal_base @ _LIGHT, 0.0, None)
+    return solid.albedo(local, face) * shade[:, None]
+
+
 class Renderer:
     """Renders a :class:`Scene` from any camera pose and intrinsics."""
 
@@ -231,13 +260,22 @@ class Renderer:
         Returns ``(t, obj, face, rgb)``: depth along the camera z axis (inf for no hit), object id,
         face code, and the shaded colour (N, 3) float (None unless ``want_color``).
         """
-        n = len(uv)
         R = T_base_cam[:3, :3]
         C = T_base_cam[:3, 3]
         if rays_cam is None:
             rays_cam = rays_for_pixels(K, uv)
         D = rays_cam @ R.T  # base-frame directions, scaled so t is camera-frame z
-        # table plane z = table_z, seen from above only
+        t, obj, face, rgb = self._cast_table(C, D, want_color)
+        corners, order = self._solids_nearest_first(T_base_cam)
+        for k in order:
+            sel = self._rays_to_test(k, corners[k], uv, K, t, grid, candidates, row0)
+            if sel is not None and sel.size:
+                self._cast_solid(k, sel, C, D, t, obj, face, rgb)
+        return t, obj, face, rgb
+
+    def _cast_table(self, C: np.ndarray, D: np.ndarray, want_color: bool):
+        """Rays from ``C`` (3,) along base directions ``D`` (N, 3) against the table: ``_cast``'s 4 outputs, no box."""
+        n = len(D)
         dz = D[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = (self.scene.table_z - C[2]) / dz
@@ -251,71 +289,60 @@ class Renderer:
             rgb = np.empty((n, 3))
             rgb[:] = table_rgb
             rgb[~hit] = 0.0
+        return t, obj, face, rgb
 
+    def _solids_nearest_first(self, T_base_cam: np.ndarray) -> tuple[list[np.ndarray], list[int]]:
+        """Each solid's corners (8, 3) in the camera frame, mm, and the solid indices by their nearest corner's z."""
         T_cam_base = invert(T_base_cam)
         corners = [transform_points(T_cam_base, solid.corners()) for solid in self.solids]
         order = sorted(range(len(self.solids)), key=lambda k: float(corners[k][:, 2].min()))
-        for k in order:
-            solid = self.solids[k]
-            corners_cam = corners[k]
-            near_z = float(corners_cam[:, 2].min())
-            if candidates is not None:
-                sel = candidates.get(k)
-                if sel is None:
-                    continue
-            elif np.all(corners_cam[:, 2] > 1.0):
-                cuv, _ = project(corners_cam, K)
-                if grid is not None:
-                    sel = _silhouette_pixels(cuv - np.array([0.0, row0]), grid)
-                else:
-                    u0, v0 = cuv.min(axis=0) - 1.0
-                    u1, v1 = cuv.max(axis=0) + 1.0
-                    sel = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
-            elif np.all(corners_cam[:, 2] <= 0):
-                continue
+        return corners, order
+
+    def _rays_to_test(
+        self, k: int, corners_cam: np.ndarray, uv: np.ndarray, K: np.ndarray, t: np.ndarray, grid, candidates, row0: int
+    ) -> np.ndarray | None:
+        """Indices (M,) of the rays solid ``k`` is tested against (see :meth:`_cast`), less the occluded; or None."""
+        near_z = float(corners_cam[:, 2].min())
+        if candidates is not None:
+            sel = candidates.get(k)
+            if sel is None:
+                return None
+        elif np.all(corners_cam[:, 2] > 1.0):
+            cuv, _ = project(corners_cam, K)
+            if grid is not None:
+                sel = _silhouette_pixels(cuv - np.array([0.0, row0]), grid)
             else:
-                sel = np.arange(n)
-            if sel.size and np.isfinite(near_z):
-                sel = sel[t[sel] > near_z]  # occluded by something nearer than any point of this box
-            if sel.size == 0:
-                continue
-            Rinv = solid.T_inv[:3, :3]
-            o = Rinv @ C + solid.T_inv[:3, 3]  # camera centre in the box frame
-            d = D[sel] @ Rinv.T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv_d = 1.0 / d
-                t1 = (-solid.half - o) * inv_d
-                t2 = (solid.half - o) * inv_d
-            tmin_axes = np.minimum(t1, t2)
-            tmax_axes = np.maximum(t1, t2)
-            # rays parallel to a slab: inside it -> (-inf, inf), outside -> empty
-            parallel = d == 0
-            if np.any(parallel):
-                inside = np.abs(o)[None, :] <= solid.half[None, :]
-                tmin_axes = np.where(parallel, np.where(inside, -np.inf, np.inf), tmin_axes)
-                tmax_axes = np.where(parallel, np.where(inside, np.inf, -np.inf), tmax_axes)
-            axis = np.argmax(tmin_axes, axis=1)
-            tmin = np.take_along_axis(tmin_axes, axis[:, None], axis=1)[:, 0]
-            tmax = np.min(tmax_axes, axis=1)
-            ok = (tmin <= tmax) & (tmin > 1e-6) & (tmin < t[sel])
-            if not np.any(ok):
-                continue
-            idx = sel[ok]
-            a = axis[ok]
-            dk = d[ok]
-            entering_sign = -np.sign(np.take_along_axis(dk, a[:, None], axis=1)[:, 0])  # face normal sign
-            fc = (2 * a + (entering_sign > 0)).astype(np.int8)
-            t[idx] = tmin[ok]
-            obj[idx] = k
-            face[idx] = fc
-            if want_color:
-                normal_local = np.zeros((idx.size, 3))
-                normal_local[np.arange(idx.size), a] = entering_sign
-                normal_base = normal_local @ solid.T[:3, :3].T
-                local = o + dk * tmin[ok][:, None]
-                shade = _AMBIENT + _DIFFUSE * np.clip(normal_base @ _LIGHT, 0.0, None)
-                rgb[idx] = solid.albedo(local, fc) * shade[:, None]
-        return t, obj, face, rgb
+                u0, v0 = cuv.min(axis=0) - 1.0
+                u1, v1 = cuv.max(axis=0) + 1.0
+                sel = np.flatnonzero((uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1))
+        elif np.all(corners_cam[:, 2] <= 0):
+            return None
+        else:
+            sel = np.arange(len(uv))
+        if sel.size and np.isfinite(near_z):
+            sel = sel[t[sel] > near_z]  # occluded by something nearer than any point of this box
+        return sel
+
+    def _cast_solid(self, k, sel, C, D, t, obj, face, rgb) -> None:
+        """Rays ``sel`` (M,) against solid ``k``: where it is the nearest hit yet, write t, obj, face, rgb in place."""
+        solid = self.solids[k]
+        Rinv = solid.T_inv[:3, :3]
+        o = Rinv @ C + solid.T_inv[:3, 3]  # camera centre in the box frame
+        d = D[sel] @ Rinv.T
+        tmin, tmax, axis = _slab_entries(o, d, solid.half)
+        ok = (tmin <= tmax) & (tmin > 1e-6) & (tmin < t[sel])
+        if not np.any(ok):
+            return
+        idx = sel[ok]
+        a = axis[ok]
+        dk = d[ok]
+        entering_sign = -np.sign(np.take_along_axis(dk, a[:, None], axis=1)[:, 0])  # face normal sign
+        fc = (2 * a + (entering_sign > 0)).astype(np.int8)
+        t[idx] = tmin[ok]
+        obj[idx] = k
+        face[idx] = fc
+        if rgb is not None:
+            rgb[idx] = _shade(solid, o + dk * tmin[ok][:, None], a, entering_sign, fc)
 
     # -- images ---------------------------------------------------------------------------------
     def render(
