@@ -6,8 +6,10 @@ import os
 import sys
 from pathlib import Path
 
-# the test-data makers (tests/makers) are shared with the tests
-sys.path.insert(1, str(Path(__file__).resolve().parents[1] / "tests"))
+# the project itself first (its packages, not the tests' folders of the same names), then the test-data makers
+# (tests/makers), which the benchmarks share with the tests
+_ROOT = Path(__file__).resolve().parents[1]
+sys.path[1:1] = [str(_ROOT), str(_ROOT / "tests")]
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
