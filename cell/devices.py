@@ -8,17 +8,20 @@ An *air run* (:class:`AirRobot`) moves the real robot through a recipe while the
 simulated: every motion goes to the real arm, then the simulated world (parts, the vacuum, the
 camera's view) follows the pose the real arm reports; the vacuum is switched in the sim only.
 Every robot, whatever it is, is wrapped in the safety guard (:class:`drivers.safety.GuardedRobot`).
+The wrappers here (:class:`AirRobot`, :class:`AirExtruder`) have the lifecycle of :mod:`drivers.lifecycle`.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.errors import DeviceError
-from drivers.protocols import Camera, Robot
+from drivers.lifecycle import Lifecycle
+from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from drivers.safety import GuardedRobot
 from drivers.sim.camera import SimBedCamera, SimCamera, SimInspectionCamera
 from drivers.sim.extruder import SimExtruder
@@ -129,19 +132,23 @@ def guard(robot: Robot, profile: CellProfile, speed_scale: float = 1.0) -> Guard
     )
 
 
-def connect_all(devices: dict[str, object]) -> None:
+Device = Robot | Camera | Extruder | Profiler | PoseStream
+
+
+def connect_all(devices: dict[str, Device]) -> None:
     """Connect every device; if any fails, close those that connected and report every failure at once."""
-    failures, connected = [], []
+    failures: list[str] = []
+    connected: list[Device] = []
     for role, dev in devices.items():
         try:
-            dev.connect()  # type: ignore[attr-defined]
+            dev.connect()
             connected.append(dev)
         except Exception as exc:
-            failures.append(f"{role} ({getattr(dev, 'name', None) or getattr(dev, 'serial', '?')}): {exc}")
+            failures.append(f"{role} ({dev.name}): {exc}")
     if failures:
         for dev in connected:
             try:
-                dev.close()  # type: ignore[attr-defined]
+                dev.close()
             except Exception:
                 pass
         raise DeviceError("cannot connect " + "; ".join(failures))
@@ -151,13 +158,16 @@ def needs_vacuum(profile: CellProfile, tools_used: set[str]) -> bool:
     return any(t.kind == "vacuum" and t.vacuum_output is not None for t in profile.tools if t.name in tools_used)
 
 
-class AirRobot:
+class AirRobot(Lifecycle):
     """A real robot moving through a simulated world (an air run).
 
     Motion, tool and pose go to the real robot; after each motion the simulated world follows the pose
     the real robot reports, so the sim camera renders from where the real arm is. Digital I/O (the
-    vacuum) stays in the sim: nothing is gripped on the real cell.
+    vacuum) stays in the sim: nothing is gripped on the real cell. ``connect()`` / ``close()`` connect and
+    close both; ``stop()`` and ``time_s()`` (the sim's clock) work at any time.
     """
+
+    device_kind = "robot"
 
     def __init__(self, real: Robot, sim: SimRobot) -> None:
         self.real, self.sim = real, sim
@@ -166,11 +176,11 @@ class AirRobot:
     def __getattr__(self, attr: str):
         return getattr(self.real, attr)
 
-    def connect(self) -> None:
+    def _connect(self) -> None:
         self.real.connect()
         self.sim.connect()
 
-    def close(self) -> None:
+    def _close(self) -> None:
         try:
             self.real.close()
         finally:
@@ -178,30 +188,37 @@ class AirRobot:
 
     def follow(self) -> np.ndarray:
         """Put the simulated flange where the real robot's is; returns the real TCP pose."""
+        self._require()
         T = self.real.tcp_pose()
         w = self.sim.world
         w.move_flange(T @ invert(w.tool().T_flange_tcp))
         return T
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None = None) -> None:
+        self._require()
         self.real.move_linear(T_base_tcp, speed_mm_s, tool=tool)
         self.sim.move_linear(self.real.tcp_pose(), speed_mm_s, tool=tool)
 
     def move_joint(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None = None) -> None:
+        self._require()
         self.real.move_joint(T_base_tcp, speed_mm_s, tool=tool)
         self.sim.move_joint(self.real.tcp_pose(), speed_mm_s, tool=tool)
 
     def tcp_pose(self) -> np.ndarray:
+        self._require()
         return self.real.tcp_pose()
 
     def set_tool(self, name: str, T_flange_tcp: np.ndarray) -> None:
+        self._require()
         self.real.set_tool(name, T_flange_tcp)
         self.sim.set_tool(name, T_flange_tcp)
 
     def set_digital_output(self, channel: int, on: bool) -> None:
+        self._require()
         self.sim.set_digital_output(channel, on)
 
     def digital_input(self, channel: int) -> bool:
+        self._require()
         return self.sim.digital_input(channel)
 
     def stop(self) -> None:
@@ -226,36 +243,49 @@ def make_extruder(choice: str | None, profile: CellProfile):
     return MarlinExtruder(port, **kw)
 
 
-class AirExtruder:
+class AirExtruder(Lifecycle):
     """A real extruder board feeding into a simulated world: the real board is commanded, and the sim
-    deposits what it was commanded to feed (so the map sees the commanded print)."""
+    deposits what it was commanded to feed (so the map sees the commanded print). ``connect()`` / ``close()``
+    connect and close both; ``safe_off()`` works at any time."""
 
-    def __init__(self, real, sim) -> None:
+    device_kind = "extruder"
+
+    def __init__(self, real: Extruder, sim: SimExtruder) -> None:
         self.real, self.sim = real, sim
         self.name = f"{real.name} (sim world)"
 
-    def connect(self) -> None:
+    def _connect(self) -> None:
         self.real.connect()
         self.sim.connect()
 
-    def close(self) -> None:
+    def _close(self) -> None:
         try:
             self.real.close()
         finally:
             self.sim.close()
 
-    def set_temperature(self, target_c: float, wait: bool = False, timeout_s: float = 600.0, progress=None) -> None:
+    def set_temperature(
+        self,
+        target_c: float,
+        wait: bool = False,
+        timeout_s: float = 600.0,
+        progress: Callable[[float, float], None] | None = None,
+    ) -> None:
+        self._require()
         self.real.set_temperature(target_c, wait=wait, timeout_s=timeout_s, progress=progress)
         self.sim.target_c = self.sim.temperature_c = float(target_c)
 
     def temperature(self) -> tuple[float, float]:
+        self._require()
         return self.real.temperature()
 
     def feed(self, length_mm: float, feedrate_mm_s: float) -> None:
+        self._require()
         self.real.feed(length_mm, feedrate_mm_s)
         self.sim.pending_mm += float(length_mm)
 
     def wait_idle(self, timeout_s: float = 120.0) -> None:
+        self._require()
         self.real.wait_idle(timeout_s)
 
     def safe_off(self) -> None:

@@ -1,17 +1,20 @@
 """Errors of devices. Vendor exceptions are translated at the driver boundary (``raise ... from exc``).
 
-::
+Their branch of the tree (the whole tree, from ``CellError`` down, is drawn in :mod:`vision.errors`;
+``tests/vision/test_errors.py`` checks both drawings against the classes)::
 
-    CellError (vision.errors)
-    └── DriverError(device=...)            a device failed or refused
-        ├── DeviceError                    a device cannot be built or reached (a bad URL, none given, several down)
-        ├── ConnectionLost                 the link to the device dropped (or never came up)
-        ├── DriverTimeout                  the device did not answer in time
-        ├── ProtocolError(request, reply)  a garbled or unexpected reply
-        ├── MotionRefused(pose=...)        the robot refuses a motion (limits, reach, controller)
-        ├── SafetyStop(kind=...)           the robot is in a protective or emergency stop
-        ├── DeviceHalted                   a device stopped itself (firmware kill(), thermal runaway...)
-        └── DeviceReset                    a device reset mid-session: everything it held is lost
+    DriverError(device=)                (drivers.errors)       a device failed or refused
+    ├── DeviceError                     (drivers.errors)       a device cannot be built or reached (a bad URL,
+    │                                                          none given, several down)
+    ├── ConnectionLost                  (drivers.errors)       the link dropped, never came up, or was closed
+    ├── DriverTimeout                   (drivers.errors)       the device did not answer in time
+    ├── ProtocolError(request=, reply=) (drivers.errors)       a garbled or unexpected reply
+    ├── MotionRefused(pose=)            (drivers.errors)       the robot refuses a motion (limits, reach, tool)
+    ├── SafetyStop(kind=)               (drivers.errors)       the robot is in a protective or emergency stop
+    ├── DeviceHalted                    (drivers.errors)       a device stopped itself (firmware kill(), thermal
+    │                                                          runaway...)
+    ├── DeviceReset                     (drivers.errors)       a device reset mid-session: everything it held is lost
+    └── EndOfRecording                  (drivers.realsense)    a recording played back has no more frames
 """
 
 from __future__ import annotations

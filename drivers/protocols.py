@@ -2,6 +2,13 @@
 
 Poses are 4x4 float64 transforms in mm (``T_base_tcp``: the tool centre point in the robot base
 frame). Commands are idempotent (``set_digital_output(ch, True)`` twice is the same as once).
+
+Every device has a ``name`` (what its errors and the run's events call it) and one lifecycle: ``connect()``,
+then use, then ``close()``. Used while not connected (never, the link dropped, or closed) it raises
+``ConnectionLost`` naming itself, except the calls meant for any time (``Robot.stop``, ``Robot.time_s``,
+``Extruder.safe_off``); ``connect()`` after ``close()`` raises ``ConnectionLost`` (make a
+new driver); ``close()`` twice is the same as once. The simulated drivers and the wrappers share it
+(:mod:`drivers.lifecycle`); ``tests/drivers/test_protocols.py`` checks every driver against its protocol.
 """
 
 from __future__ import annotations
@@ -54,9 +61,21 @@ class Robot(Protocol):
 
 @runtime_checkable
 class Camera(Protocol):
-    """An RGB-D camera. ``capture`` leaves ``T_base_cam`` as identity: the caller knows the pose."""
+    """An RGB-D camera. ``capture`` leaves ``T_base_cam`` as identity: the caller knows the pose.
 
+    ``K``, ``width`` and ``height`` describe the frames ``capture`` returns (depth aligned to colour): a
+    camera that reads them from the device (the RealSense) knows them once connected, and has ``None``
+    before; a simulated camera knows them from the start.
+    """
+
+    name: str
+    #: the device's serial number ("" while a real camera asked for "any one" is not connected yet)
     serial: str
+    #: 3x3 intrinsics of the colour stream, px
+    K: np.ndarray | None
+    #: image size, px
+    width: int | None
+    height: int | None
 
     def connect(self) -> None: ...
 
@@ -128,6 +147,12 @@ class PoseStream(Protocol):
 
     On an ABB this is the logger port, on a UR the RTDE receive stream; the sim's follows its motions.
     """
+
+    name: str
+
+    def connect(self) -> None: ...
+
+    def close(self) -> None: ...
 
     def start(self) -> None:
         """Begin recording poses (already started: keep going)."""

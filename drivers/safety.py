@@ -6,7 +6,9 @@ limit, or that assumes another tool (or another TCP) than the one declared on th
 every speed by ``speed_scale`` (0-1, for first runs). The wrapped driver sees only checked commands.
 
 The limits are plain values (the cell wires them from the cell profile), so the guard works the same
-for the sim, an air run and a production run.
+for the sim, an air run and a production run. The guard has the lifecycle of :mod:`drivers.lifecycle`
+itself (its ``connect()`` / ``close()`` connect and close the driver): nothing reaches the driver before
+``connect()`` or after ``close()``.
 """
 
 from __future__ import annotations
@@ -14,11 +16,12 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.errors import MotionRefused
+from drivers.lifecycle import Lifecycle
 from drivers.protocols import Robot
 from vision.poses import is_rigid, pose_difference
 
 
-class GuardedRobot:
+class GuardedRobot(Lifecycle):
     """A robot whose every move is checked against the cell's limits first.
 
     Parameters
@@ -35,6 +38,8 @@ class GuardedRobot:
         Name -> ``T_flange_tcp`` of the cell's tools; ``set_tool`` of another tool, or of a known one
         with another TCP, is refused. ``None`` accepts any tool.
     """
+
+    device_kind = "robot"
 
     def __init__(
         self,
@@ -62,16 +67,17 @@ class GuardedRobot:
         return getattr(self.robot, attr)
 
     # -- lifecycle: a new connection knows no tool until one is declared --------------------------
-    def connect(self) -> None:
+    def _connect(self) -> None:
         self.active_tool, self.T_flange_tcp = None, None
         self.robot.connect()
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self.robot.close()
 
     # -- checks -----------------------------------------------------------------------------------
     def check_move(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None) -> np.ndarray:
         """The checked target; raises ``MotionRefused`` naming the limit it breaks."""
+        self._require()
         T = np.asarray(T_base_tcp, float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rigid(T):
             raise MotionRefused("the target is not a rigid 4x4 pose", self.name, T if T.shape == (4, 4) else None)
@@ -108,6 +114,7 @@ class GuardedRobot:
         self.robot.move_joint(T, speed_mm_s * self.speed_scale, tool=tool)
 
     def set_tool(self, name: str, T_flange_tcp: np.ndarray) -> None:
+        self._require()
         T = np.asarray(T_flange_tcp, float)
         if self.tools is not None:
             if name not in self.tools:
@@ -122,12 +129,15 @@ class GuardedRobot:
         self.active_tool, self.T_flange_tcp = name, T.copy()
 
     def tcp_pose(self) -> np.ndarray:
+        self._require()
         return self.robot.tcp_pose()
 
     def set_digital_output(self, channel: int, on: bool) -> None:
+        self._require()
         self.robot.set_digital_output(channel, on)
 
     def digital_input(self, channel: int) -> bool:
+        self._require()
         return self.robot.digital_input(channel)
 
     def stop(self) -> None:

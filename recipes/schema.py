@@ -1,6 +1,8 @@
 """The pydantic schema of what people write: materials blocks, cell profiles and recipes.
 
 Lengths in mm. Every model forbids unknown keys, so a misspelt field is an error, not a silent default.
+Every yes/no field is a ``StrictBool``: only YAML's ``true`` / ``false`` (the loader keeps ``on``, ``off``,
+``yes`` and ``no`` as strings, and pydantic's lax mode would take them, or ``1``, as booleans).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pydantic import (
     Field,
     PositiveFloat,
     PositiveInt,
+    StrictBool,
     Tag,
     field_validator,
     model_validator,
@@ -116,8 +119,8 @@ class DepthFiltersSpec(_Strict):
     """RealSense post-processing of depth before it is aligned to colour; each is optional."""
 
     decimation: int | None = Field(None, ge=2, le=8, description="Decimation magnitude 2-8 (fewer, smoother pixels)")
-    spatial: bool = Field(False, description="Edge-preserving spatial smoothing")
-    temporal: bool = Field(False, description="Temporal smoothing over successive frames")
+    spatial: StrictBool = Field(False, description="Edge-preserving spatial smoothing")
+    temporal: StrictBool = Field(False, description="Temporal smoothing over successive frames")
     hole_filling: Literal[0, 1, 2] | None = Field(
         None, description="Fill holes: 0 from the left, 1 the farthest around, 2 the nearest around"
     )
@@ -374,7 +377,7 @@ class MapSpec(_Strict):
     p_miss: float = Field(0.25, gt=0.0, lt=0.5, description="P(occupied | cell seen free)")
     clamp: PositiveFloat = Field(6.0, description="Log-odds are kept within +-clamp")
     segment: SegmentSpec = Field(default_factory=SegmentSpec, description="Segmentation of the material")
-    survey: bool = Field(True, description="Survey the empty bed first: material found then is pre-existing")
+    survey: StrictBool = Field(True, description="Survey the empty bed first: material found then is pre-existing")
 
 
 class MisalignmentSpec(_Strict):

@@ -188,10 +188,11 @@ class RunContext:
 
     def camera_view_mm(self, distance_mm: float) -> tuple[float, float]:
         """The camera's field of view (width, height) in mm on a plane ``distance_mm`` in front of it."""
-        K = getattr(self.camera, "K", None)
-        w, h = getattr(self.camera, "width", 1280), getattr(self.camera, "height", 720)
-        fx, fy = (K[0, 0], K[1, 1]) if K is not None else (909.0, 909.0)
-        return distance_mm * w / fx, distance_mm * h / fy
+        cam = self.camera
+        K, w, h = cam.K, cam.width, cam.height
+        if K is None or w is None or h is None:
+            raise RoutineError(f"the camera {cam.name} does not know its intrinsics yet: it is not connected")
+        return distance_mm * w / K[0, 0], distance_mm * h / K[1, 1]
 
     def capture(self, name: str) -> Frame:
         """Capture a frame and fill in ``T_base_cam``: from the robot pose and the camera mounting, or a fixed

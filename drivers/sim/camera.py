@@ -6,46 +6,46 @@ draped parts; :class:`SimBedCamera` a printing cell's bed and what was deposited
 The frame it returns has ``T_base_cam`` left as identity, as a real camera would: the controller fills
 it in from the robot pose and its own calibration, which may be wrong; the sim renders from the truth.
 The noise-free view is kept while nothing in view moves, so repeated captures (verification averages three)
-only draw new noise.
+only draw new noise. Each has the :class:`~drivers.protocols.Camera` protocol's ``name``, ``serial``, ``K``,
+``width`` and ``height`` from the start, and the lifecycle of :mod:`drivers.lifecycle`; a capture takes 1/30 s
+of the world's clock.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from drivers.errors import ConnectionLost
+from drivers.lifecycle import Lifecycle
 from drivers.world.bed import PrintBed
 from drivers.world.render import DepthNoise, Renderer, default_intrinsics
 from drivers.world.scene import Scene
 from drivers.world.world import SimWorld
-from vision.camera import project
+from vision.camera import project, project_from_base
 from vision.frame import Frame
 from vision.poses import invert, transform_points
 
 
-class SimCamera:
+class SimCamera(Lifecycle):
+    """The sim camera of a pick-and-place cell: the scene (parts, chessboard) at the D435's 1280x720 colour
+    intrinsics, from the camera's real pose on the flange."""
+
+    name = "sim-camera"
     serial = "SIM-D435-0001"
+    device_kind = "camera"
 
     def __init__(self, world: SimWorld, seed: int = 0, noise: DepthNoise | None = None) -> None:
         self.world = world
         self.seed = seed
         self.noise = noise
+        self.K, self.width, self.height = default_intrinsics()
         self.captures = 0
-        self.connected = False
         self._cache: tuple | None = None
 
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
-
-    @staticmethod
-    def _in_view(scene: Scene, T_base_cam: np.ndarray) -> bytes:
+    def _in_view(self, scene: Scene, T_base_cam: np.ndarray) -> bytes:
         """What of the world the camera can see, as a key: the poses of the boxes in its view."""
         if not scene.boxes:
             return b""
-        K, w, h = default_intrinsics()
+        K, w, h = self.K, self.width, self.height
         T_cam_base = invert(T_base_cam)
         corners = np.stack([Renderer.box_corners(b) for b in scene.boxes])  # (n, 8, 3)
         uv, z = project(transform_points(T_cam_base, corners.reshape(-1, 3)), K)
@@ -55,6 +55,7 @@ class SimCamera:
         return b"".join(b.T_base_box.tobytes() for b, vis in zip(scene.boxes, inside, strict=True) if vis)
 
     def capture(self) -> Frame:
+        self._require()
         w = self.world
         self.captures += 1
         T_base_cam = w.T_base_cam()
@@ -80,13 +81,15 @@ class SimCamera:
         return as_captured(f, self.serial, self.captures)
 
 
-class SimInspectionCamera:
+class SimInspectionCamera(Lifecycle):
     """The sim camera of an inspection cell: the draped parts (:mod:`drivers.world.textile`) rendered with their
     textiles when one is in view, else the cell as :class:`SimCamera` renders it (the chessboard, for the
     hand-eye calibration), both at the profile's intrinsics. Eye-in-hand, it renders from the camera's real
     pose on the flange; a fixed camera (``T_base_cam``) from where it stands."""
 
+    name = "sim-inspection-camera"
     serial = "SIM-D435-0002"
+    device_kind = "camera"
 
     def __init__(
         self,
@@ -103,13 +106,6 @@ class SimInspectionCamera:
         self.fixed = None if T_base_cam is None else np.asarray(T_base_cam, float)
         self.noise = noise
         self.captures = 0
-        self.connected = False
-
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
 
     def _sees_a_part(self, T_base_cam: np.ndarray) -> bool:
         parts = getattr(self.world.textile, "parts", [])
@@ -121,6 +117,7 @@ class SimInspectionCamera:
         return bool(np.any(inside))
 
     def capture(self) -> Frame:
+        self._require()
         w = self.world
         self.captures += 1
         T_base_cam = self.fixed if self.fixed is not None else w.T_base_cam()
@@ -153,35 +150,27 @@ def as_captured(f: Frame, serial: str, number: int) -> Frame:
     )
 
 
-class SimBedCamera:
+class SimBedCamera(Lifecycle):
     """The eye-in-hand colour camera of a printing cell, seeing the bed (and the chessboard when in view).
 
     The bed and its deposit are drawn by :meth:`PrintBed.render`; where the chessboard is in view (for
     calibration) the frame comes from the scene renderer instead, with the bed's plane as its table.
     """
 
+    name = "sim-bed-camera"
     serial = "SIM-PRINT-CAM-0001"
+    device_kind = "camera"
 
-    def __init__(self, world, bed: PrintBed, K: np.ndarray, width: int, height: int, seed: int = 0) -> None:
+    def __init__(self, world: SimWorld, bed: PrintBed, K: np.ndarray, width: int, height: int, seed: int = 0) -> None:
         self.world, self.bed = world, bed
         self.K, self.width, self.height = np.asarray(K, float), int(width), int(height)
         self.seed = seed
         self.captures = 0
-        self.connected = False
-        self.name = "sim print camera"
-
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
 
     def _sees_chessboard(self, T_base_cam: np.ndarray) -> bool:
         board = self.world.scene.chessboard
         if board is None:
             return False
-        from vision.camera import project_from_base
-
         cols, rows = board.pattern
         corners = np.array([[0, 0, 0], [cols - 1, 0, 0], [0, rows - 1, 0], [cols - 1, rows - 1, 0]], float)
         p = (board.T_base_board @ np.column_stack([corners * board.square_mm, np.ones(4)]).T).T[:, :3]
@@ -189,12 +178,8 @@ class SimBedCamera:
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
         return bool(np.all(z > 0) and np.any(inside))
 
-    def capture(self):
-        from drivers.world.render import Renderer
-        from vision.frame import Frame
-
-        if not self.connected:
-            raise ConnectionLost("the camera is not connected", self.name)
+    def capture(self) -> Frame:
+        self._require()
         self.captures += 1
         T = self.world.T_base_cam()
         rng = np.random.default_rng([self.seed, self.captures])

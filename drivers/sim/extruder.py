@@ -1,7 +1,8 @@
 """The simulated extruder board: the :class:`~drivers.protocols.Extruder` protocol over a :class:`PrintBed`.
 
 The heater is first-order (with thermal runaway as a fault); the filament the host commands is deposited
-while the robot moves (:meth:`SimExtruder.motion`, a motion listener of the sim robot).
+while the robot moves (:meth:`SimExtruder.motion`, a motion listener of the sim robot). Its time is the
+world's clock (a wait for the nozzle's temperature advances it); its lifecycle that of :mod:`drivers.lifecycle`.
 """
 
 from __future__ import annotations
@@ -10,20 +11,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.errors import ConnectionLost, DeviceHalted, DriverError
+from drivers.errors import DeviceHalted, DriverError, DriverTimeout
+from drivers.lifecycle import Lifecycle
 from drivers.world.bed import PrintBed
+from drivers.world.world import SimWorld
 
 
 @dataclass
-class SimExtruder:
+class SimExtruder(Lifecycle):
     """The simulated extruder board: heater and feed, depositing on a :class:`PrintBed` as the robot moves.
 
-    ``feed(e_mm, feedrate)`` queues filament; the next robot motion lays it along its path. Faults:
-    ``thermal_runaway`` (the heater halts the board), ``extruder_disconnect`` (the link drops), and
-    ``under_extrusion`` (only a fraction of what is commanded comes out).
+    ``feed(e_mm, feedrate)`` queues filament; the next robot motion lays it along its path. Faults (of the
+    ``world``'s plan): ``thermal_runaway`` (the heater halts the board), ``extruder_disconnect`` (the link
+    drops), and ``under_extrusion`` (only a fraction of what is commanded comes out). ``safe_off()`` works at
+    any time.
     """
 
     bed: PrintBed
+    world: SimWorld  # its clock is the extruder's; heating advances it
     min_extrude_c: float = 170.0
     heat_tau_s: float = 20.0
     ambient_c: float = 22.0
@@ -33,41 +38,30 @@ class SimExtruder:
     pending_mm: float = 0.0
     fed_mm: float = 0.0
     under_extrusion: float = 0.0  # fraction missing
-    connected: bool = False
     halted: str | None = None
     line: int = 0
     moves: int = 0  # extruding moves so far (faults count them)
-    clock_s: float = 0.0
-    world: object | None = None  # the sim world whose clock heating advances
     log: list[str] = field(default_factory=list)
 
+    device_kind = "extruder"
+
     # -- the Extruder protocol ----------------------------------------------------------------------
-    def connect(self) -> None:
-        self.connected = True
-
-    def close(self) -> None:
-        self.connected = False
-
     def set_temperature(self, target_c: float, wait: bool = False, timeout_s: float = 600.0, progress=None) -> None:
         self._require()
         self.target_c = float(target_c)
         self.log.append(f"target {target_c:g} C")
         if not wait:
             return
-        t = 0.0
+        waited_s = 0.0  # of the world's clock, in steps of 1 s
         while abs(self.temperature_c - self.target_c) > 1.0 and self.target_c > 0:
-            if t >= timeout_s:
-                from drivers.errors import DriverTimeout
-
+            if waited_s >= timeout_s:
                 raise DriverTimeout(
                     f"nozzle at {self.temperature_c:.1f} C, target {self.target_c:.0f} C after {timeout_s:g} s",
                     self.name,
                 )
             self.heat_for(1.0)
-            t += 1.0
-            self.clock_s += 1.0
-            if self.world is not None:
-                self.world.clock_s += 1.0
+            waited_s += 1.0
+            self.world.clock_s += 1.0
             if progress is not None:
                 progress(self.temperature_c, self.target_c)
         self.temperature_c = self.target_c if self.target_c > 0 else self.temperature_c
@@ -97,10 +91,7 @@ class SimExtruder:
         self.log.append("safe off: heater off, feed stopped")
 
     def _faults(self) -> None:
-        plan = getattr(self.world, "faults", None)
-        if plan is None:
-            return
-        for f in plan.faults:
+        for f in self.world.faults.faults:
             if f.fired or f.at != self.moves:
                 continue
             if f.name == "bed_shift":
@@ -121,8 +112,7 @@ class SimExtruder:
     def _require(self) -> None:
         if self.halted:
             raise DeviceHalted(f"the extruder board halted: {self.halted}", self.name)
-        if not self.connected:
-            raise ConnectionLost("not connected to the extruder", self.name)
+        super()._require()
 
     def heat_for(self, seconds: float) -> None:
         """Let ``seconds`` of simulated time pass for the heater."""
@@ -143,8 +133,7 @@ class SimExtruder:
             return
         self.fed_mm += feed
         self.bed.deposit(np.asarray(p0_base, float), np.asarray(p1_base, float), feed, self.line, self.moves)
-        plan = getattr(self.world, "faults", None)
-        for f in plan.faults if plan is not None else []:
+        for f in self.world.faults.faults:
             if f.name == "bed_shift" and not f.fired and f.at == self.moves:
                 f.fired = True
                 self.bed.shift(f.value)  # the bed, and everything on it, moves along base x

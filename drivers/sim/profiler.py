@@ -16,7 +16,8 @@ profiles.
 - :class:`SimPoseStream`: the :class:`~drivers.protocols.PoseStream` protocol: the robot's REPORTED TCP
   pose (no vibration) every ``1 / rate_hz`` s along the same motions.
 
-Both streams sample on a fixed grid from the sim time they were started at, through motions and pauses
+Both have the lifecycle of :mod:`drivers.lifecycle` (``start()``/``stop()`` need a connection) and both
+sample on a fixed grid of the world's clock from the sim time they were started at, through motions and pauses
 alike (a real profiler and logger keep running while the arm stands), so a profiler and a pose stream
 started together share their sample times at every other profile (100 Hz and 50 Hz).
 Every motion of the sim robot is treated as a straight line in TCP space (the sim moves joint moves
@@ -30,7 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers.errors import ConnectionLost, DriverError
+from drivers.errors import DriverError
+from drivers.lifecycle import Lifecycle
 from drivers.sim.robot import SETTLE_S, SimRobot
 from vision.poses import pose_from_xyzrpy
 from vision.profiles import ProfileBatch
@@ -132,7 +134,7 @@ class _Vibration:
 
 
 # -- the devices -----------------------------------------------------------------------------------
-class SimProfiler:
+class SimProfiler(Lifecycle):
     """A simulated laser line profiler on the sim robot, scanning a simulated tape (module docstring).
 
     ``tape`` is anything with a vectorised ``height(x, y) -> z`` (:class:`Surface`: a
@@ -144,6 +146,7 @@ class SimProfiler:
     """
 
     name = "sim-profiler"
+    device_kind = "profiler"
 
     def __init__(
         self,
@@ -177,29 +180,21 @@ class SimProfiler:
             self.vibration_um / 1000.0, np.random.default_rng([seed, 71]), vibration_band_hz, vibration_axes
         )
         self._follow = _Follower(robot, self.rate_hz, self._measure)
-        self.connected = False
-        self.closed = False
         self._t: list[np.ndarray] = []
         self._xz: list[np.ndarray] = []
         self.log: list[str] = []
 
     # -- lifecycle ---------------------------------------------------------------------------------
-    def connect(self) -> None:
-        if self.closed:
-            raise ConnectionLost("connect() after close(): make a new driver", self.name)
-        self.connected = True
+    def _connect(self) -> None:
         self.log.append("connect")
 
-    def close(self) -> None:
+    def _close(self) -> None:
         if self._follow.running:
             self._follow.stop()
-        self.connected = False
-        self.closed = True
         self.log.append("close")
 
     def start(self) -> None:
-        if not self.connected:
-            raise ConnectionLost("not connected to the profiler", self.name)
+        self._require()
         if self._follow.running:
             return
         self._t, self._xz = [], []
@@ -207,6 +202,7 @@ class SimProfiler:
         self.log.append(f"start t={self.robot.world.clock_s:.3f}")
 
     def stop(self) -> ProfileBatch:
+        self._require()
         if not self._follow.running:
             raise DriverError("stop() without start()", self.name)
         self._follow.stop()
@@ -252,11 +248,12 @@ class SimProfiler:
         self._xz.append(self.profiles(self.true_sensor_poses(t, T_base_tcp)))
 
 
-class SimPoseStream:
+class SimPoseStream(Lifecycle):
     """The sim robot's reported TCP poses at ``rate_hz`` along its motions (no vibration: the robot does
     not see it); the :class:`~drivers.protocols.PoseStream` protocol."""
 
     name = "sim-pose-stream"
+    device_kind = "pose stream"
 
     def __init__(self, robot: SimRobot, rate_hz: float = 50.0) -> None:
         self.robot = robot
@@ -265,13 +262,19 @@ class SimPoseStream:
         self._t: list[np.ndarray] = []
         self._T: list[np.ndarray] = []
 
+    def _close(self) -> None:
+        if self._follow.running:
+            self._follow.stop()
+
     def start(self) -> None:
+        self._require()
         if self._follow.running:
             return
         self._t, self._T = [], []
         self._follow.start()
 
     def stop(self) -> tuple[np.ndarray, np.ndarray]:
+        self._require()
         if not self._follow.running:
             raise DriverError("stop() without start()", self.name)
         self._follow.stop()

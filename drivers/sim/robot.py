@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import ConnectionLost, MotionRefused
+from drivers.lifecycle import Lifecycle
 from drivers.world.world import SimWorld
 from vision.poses import invert, pose_difference
 
@@ -22,10 +23,14 @@ ROTATION_DEG_S = 90.0  # the wrist turns this fast while the TCP moves
 SETTLE_S = 0.05  # per motion, to start and stop
 
 
-class SimRobot:
-    """A simulated arm. ``workspace`` is ``(min_xyz, max_xyz)`` in mm for the TCP."""
+class SimRobot(Lifecycle):
+    """A simulated arm. ``workspace`` is ``(min_xyz, max_xyz)`` in mm for the TCP.
+
+    The lifecycle of :mod:`drivers.lifecycle`; ``stop()`` and ``time_s()`` (the world's clock) work at any time.
+    """
 
     name = "sim-robot"
+    device_kind = "robot"
 
     def __init__(
         self,
@@ -43,8 +48,6 @@ class SimRobot:
         self.lo = np.asarray(workspace[0], float)
         self.hi = np.asarray(workspace[1], float)
         self.max_speed_mm_s = float(max_speed_mm_s)
-        self.connected = False
-        self.closed = False
         self.moves = 0
         self.stopped = False
         self.outputs: dict[int, bool] = {}
@@ -53,20 +56,11 @@ class SimRobot:
         self.motion_listeners: list = []
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def connect(self) -> None:
-        if self.closed:
-            raise ConnectionLost("connect() after close(): make a new driver", self.name)
-        self.connected = True
+    def _connect(self) -> None:
         self.log.append("connect")
 
-    def close(self) -> None:
-        self.connected = False
-        self.closed = True
+    def _close(self) -> None:
         self.log.append("close")
-
-    def _require(self) -> None:
-        if not self.connected:
-            raise ConnectionLost("not connected to the robot", self.name)
 
     # -- motion ----------------------------------------------------------------------------------
     def move_linear(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None = None) -> None:

@@ -52,6 +52,7 @@ def test_a_pick_and_place_world_comes_back_part_for_part():
     world = build_sim(load_recipe(MINI), 3, FaultPlan.parse(["drop_part@2"]))
     back = _round_trip(world)
     assert [b.name for b in back.scene.boxes] == [b.name for b in world.scene.boxes]
-    assert all(np.array_equal(x.T_base_box, y.T_base_box) for x, y in zip(back.scene.boxes, world.scene.boxes, strict=True))
+    pairs = zip(back.scene.boxes, world.scene.boxes, strict=True)
+    assert all(np.array_equal(x.T_base_box, y.T_base_box) for x, y in pairs)
     assert back.bed is None and back.textile is None and back.tapes == []
     assert back.faults.to_json() == world.faults.to_json()
