@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -219,50 +220,95 @@ def _check_print_task(i: int, task: PrintTask, profile: CellProfile) -> list[tup
     return out
 
 
+def read_points_csv(path: str | Path, polylines: bool = False) -> list[np.ndarray]:
+    """Points ``x, y, z`` in mm from a CSV file, as polylines (N >= 2, 3) in file order.
+
+    With ``polylines`` the file starts with the header ``polyline,x,y,z`` and each row's first column names
+    the polyline it belongs to (a print's tool path); without, every row is ``x,y,z`` of one polyline (a
+    planned path), after an optional first line naming the columns. Blank lines and lines starting with
+    ``#`` are skipped.
+
+    Raises :class:`RecipeError` naming the file and line of every problem (a polyline's number of points is
+    checked only when none of its rows was refused), and ``OSError`` or ``UnicodeDecodeError`` when the file
+    cannot be read.
+    """
+    name = str(path)
+    text = Path(path).read_text(encoding="utf-8")
+    problems: list[Problem] = []
+    lines: dict[str, list[list[float]]] = {}
+    refused: set[str] = set()
+    header: list[str] | None = None
+    for n, line in enumerate(text.splitlines(), 1):
+        row = next(csv.reader([line]), [])
+        if not line.strip() or line.lstrip().startswith("#") or all(not c.strip() for c in row):
+            continue
+        if polylines and header is None:
+            header = row
+            if [h.strip().lower() for h in header] != ["polyline", "x", "y", "z"]:
+                raise RecipeError([Problem(name, n, "", f"expected the header polyline,x,y,z, got {header}")])
+            continue
+        key, cells = (row[0].strip(), row[1:]) if polylines else ("", row)
+        if not polylines and header is None and not lines and not _numbers(cells):
+            header = row  # the first line may name the columns
+            continue
+        problem = _row_problem(line.strip(), row, cells, polylines)
+        if problem is None:
+            lines.setdefault(key, []).append([float(c) for c in cells])
+        else:
+            problems.append(Problem(name, n, "", problem))
+            refused.add(key)
+    if polylines and header is None:
+        raise RecipeError([Problem(name, 1, "", "expected the header polyline,x,y,z, got None")])
+    for key, pts in lines.items():
+        if key not in refused and len(pts) < 2:
+            problems.append(Problem(name, None, "", _too_few(key, len(pts), polylines)))
+    if not lines and not refused:
+        problems.append(Problem(name, None, "", "no points" if polylines else _too_few("", 0, polylines)))
+    if problems:
+        raise RecipeError(problems)
+    return [np.array(p) for p in lines.values()]
+
+
+def _numbers(cells: list[str]) -> bool:
+    try:
+        [float(c) for c in cells]
+    except ValueError:
+        return False
+    return True
+
+
+def _row_problem(line: str, row: list[str], cells: list[str], polylines: bool) -> str | None:
+    """What is wrong with a row of :func:`read_points_csv` (``line`` its text, ``cells`` its x, y, z), or None."""
+    if polylines and len(row) != 4:
+        return f"expected 4 columns, got {len(row)}"
+    if not _numbers(cells):
+        return f"x, y, z must be numbers, got {cells}" if polylines else f"expected x,y,z numbers in mm, got {line!r}"
+    finite = np.all(np.isfinite([float(c) for c in cells]))
+    if polylines and not finite:
+        return "x, y, z must be finite"
+    if len(cells) != 3 or not finite:
+        return f"expected three finite numbers x,y,z, got {line!r}"
+    return None
+
+
+def _too_few(key: str, n: int, polylines: bool) -> str:
+    if polylines:
+        return f"polyline {key!r} has {n} point; 2 or more needed"
+    return f"a path needs at least two x,y,z points, found {n}"
+
+
 def read_toolpath_csv(path: str | Path) -> list[np.ndarray]:
-    """Polylines from a CSV file with the header ``polyline,x,y,z`` (mm, bed frame), points in file order.
+    """Polylines from a CSV file with the header ``polyline,x,y,z`` (mm, bed frame), points in file order
+    (:func:`read_points_csv`).
 
     Raises :class:`RecipeError` naming the file and line of every problem.
     """
-    import csv
-
-    path = Path(path)
-    problems: list[Problem] = []
-    lines: dict[str, list[list[float]]] = {}
     try:
-        with path.open(newline="", encoding="utf-8") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            if header is None or [h.strip().lower() for h in header] != ["polyline", "x", "y", "z"]:
-                raise RecipeError([Problem(str(path), 1, "", f"expected the header polyline,x,y,z, got {header}")])
-            for row in reader:
-                n = reader.line_num
-                if not row or all(not c.strip() for c in row):
-                    continue
-                if len(row) != 4:
-                    problems.append(Problem(str(path), n, "", f"expected 4 columns, got {len(row)}"))
-                    continue
-                try:
-                    x, y, z = (float(c) for c in row[1:])
-                except ValueError:
-                    problems.append(Problem(str(path), n, "", f"x, y, z must be numbers, got {row[1:]}"))
-                    continue
-                if not all(np.isfinite([x, y, z])):
-                    problems.append(Problem(str(path), n, "", "x, y, z must be finite"))
-                    continue
-                lines.setdefault(row[0].strip(), []).append([x, y, z])
+        return read_points_csv(path, polylines=True)
     except FileNotFoundError:
         raise RecipeError([Problem(str(path), None, "", "no such file")]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise RecipeError([Problem(str(path), None, "", f"cannot read: {exc}")]) from None
-    for name, pts in lines.items():
-        if len(pts) < 2:
-            problems.append(Problem(str(path), None, "", f"polyline {name!r} has {len(pts)} point; 2 or more needed"))
-    if not lines:
-        problems.append(Problem(str(path), None, "", "no points"))
-    if problems:
-        raise RecipeError(problems)
-    return [np.array(p) for p in lines.values()]
 
 
 def toolpath_of(task: PrintTask, recipe_path: str | Path) -> list[np.ndarray]:

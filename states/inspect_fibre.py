@@ -2,22 +2,21 @@
 
 The camera captures the part from the task's views (eye-in-hand: the robot takes the camera to each
 pose) or once (a fixed camera); the frames are merged, meshed, ranked and read by
-:func:`vision.fibre_map.inspect_fibre`, and the run keeps the element table (CSV, JSON), the surface
-mesh with the orientations (VTK, for ParaView), an Abaqus fragment with the local orientations for an
-"as-built" FEA, and an overlay of the directions on each view.
+:func:`vision.fibre_export.inspect_frames`, and the run keeps what :func:`vision.fibre_export.export`
+writes: the element table (CSV, JSON), the surface mesh with the orientations (VTK, for ParaView), an
+Abaqus fragment with the local orientations for an "as-built" FEA, and an overlay of the directions on
+each view an element was read in.
 """
 
 from __future__ import annotations
-
-import json
 
 import numpy as np
 
 from recipes.schema import FibreInspectTask
 from states.context import RoutineError, RunContext
 from vision.errors import VisionError
-from vision.fibre_export import overlay, to_abaqus, to_csv, to_vtk
-from vision.fibre_map import FibreInspection, inspect_fibre
+from vision.fibre_export import export, inspect_frames
+from vision.fibre_map import FibreInspection
 from vision.poses import invert, pose_from_xyzrpy
 
 
@@ -55,6 +54,20 @@ def summarise(result: FibreInspection, expected_systems: int | None = None) -> d
     return out
 
 
+class _RunWriter:
+    """The run's store as the fibre export's writer: the texts in ``fibre/task<i>/`` (when the run keeps
+    texts), the overlays beside the run's other overlays."""
+
+    def __init__(self, ctx: RunContext, task: int, prefix: str) -> None:
+        self.ctx, self.task, self.prefix = ctx, task, prefix
+
+    def text(self, name: str, text: str) -> str | None:
+        return None if self.ctx.save_text is None else self.ctx.save_text(f"fibre/task{self.task}/{name}", text)
+
+    def image(self, view: int, rgb: np.ndarray) -> str:
+        return self.ctx.save_image(f"{self.prefix}_{view:03d}_fibres", rgb)
+
+
 def run(ctx: RunContext) -> str:
     task = ctx.task()
     assert task is not None and task.kind == "inspect" and task.inspect == "fibre"
@@ -62,31 +75,12 @@ def run(ctx: RunContext) -> str:
     prefix = f"fibre{i}"
     frames = capture_views(ctx, task, prefix)
     try:
-        result = inspect_fibre(
-            frames,
-            (task.space.min, task.space.max),
-            task.element_mm,
-            task.good_deg,
-            task.acceptable_deg,
-            max_systems=3,
+        result = inspect_frames(
+            frames, task.element_mm, (task.space.min, task.space.max), task.good_deg, task.acceptable_deg
         )
     except VisionError as exc:
         raise RoutineError(f"fibre inspection of task {i}: {exc}") from None
-    files = {}
-    if ctx.save_text is not None:
-        folder = f"fibre/task{i}"
-        doc = result.to_json()
-        files = {
-            "csv": ctx.save_text(f"{folder}/elements.csv", to_csv(result)),
-            "json": ctx.save_text(f"{folder}/elements.json", json.dumps(doc)),
-            "vtk": ctx.save_text(f"{folder}/surface.vtk", to_vtk(result, title=f"fibre orientation, task {i}")),
-            "abaqus": ctx.save_text(f"{folder}/orientations.inp", to_abaqus(result)),
-        }
-    for v, f in enumerate(frames):
-        if any(r.view == v for r in result.results):
-            files[f"overlay_{v}"] = ctx.save_image(
-                f"{prefix}_{v:03d}_fibres", overlay(f.color, f.K, f.T_base_cam, result, v, f.dist)
-            )
+    files = export(result, frames, _RunWriter(ctx, i, prefix), title=f"fibre orientation, task {i}", every_view=False)
     report = {"task": i, "inspect": "fibre", "views": len(frames), **summarise(result, task.textile.systems)}
     report["files"] = files
     ctx.inspection_results[i] = result

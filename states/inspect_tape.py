@@ -4,46 +4,22 @@ The robot carries the profiler along the planned centreline, the line across the
 standoff and speed, while the profiler buffers profiles and the pose stream samples the TCP (50 Hz);
 afterwards every profile is placed in the base frame with the TCP pose interpolated to its timestamp
 (slerp for the rotation), the recording is kept in the run (``tape/task<i>.npz``), and each window of
-``window_s`` is analysed (:func:`vision.tape.analyse_window`): width, thickness, lateral offset against
+``window_s`` is analysed (:func:`vision.tape.analyse_recording`): width, thickness, lateral offset against
 the plan, edge curvature, and gaps and buckles where they are.
 """
 
 from __future__ import annotations
-
-import itertools
 
 import numpy as np
 
 from recipes.schema import TapeInspectTask
 from states.context import RoutineError, RunContext
 from vision.errors import VisionError
-from vision.poses import invert, make_pose, pose_from_xyzrpy
-from vision.profiles import windows
-from vision.tape import analyse_window
-from vision.trajectory import profile_recording
+from vision.poses import invert, pose_from_xyzrpy
+from vision.tape import analyse_recording
+from vision.trajectory import profile_recording, scan_poses
 
 LEAD_MM = 10.0  # the scan starts and ends this far beyond the path's ends, so the tape's ends are seen
-
-
-def scan_poses(path: np.ndarray, standoff_mm: float) -> list[np.ndarray]:
-    """Sensor poses ``T_base_sensor`` along a path: looking straight down from ``standoff_mm`` above it, the
-    laser line (sensor x) across the path pointing left, sensor y along it; interior vertices take the
-    mean direction of their two segments; the first and last are led ``LEAD_MM`` beyond the path."""
-    p = np.asarray(path, float)
-    seg = np.diff(p[:, :2], axis=0)
-    lengths = np.linalg.norm(seg, axis=1)
-    if np.any(lengths < 1e-6):
-        raise RoutineError("the tape path has a repeated point")
-    d = seg / lengths[:, None]
-    dirs = [d[0], *[(a + b) / np.linalg.norm(a + b) for a, b in itertools.pairwise(d)], d[-1]]
-    points = p.copy()
-    points[0, :2] -= LEAD_MM * d[0]
-    points[-1, :2] += LEAD_MM * d[-1]
-    out = []
-    for q, u in zip(points, dirs, strict=True):
-        R = np.column_stack([[-u[1], u[0], 0.0], [u[0], u[1], 0.0], [0.0, 0.0, -1.0]])
-        out.append(make_pose(R, q + np.array([0.0, 0.0, standoff_mm])))
-    return out
 
 
 def run(ctx: RunContext) -> str:
@@ -56,7 +32,10 @@ def run(ctx: RunContext) -> str:
     T_tcp_sensor = pose_from_xyzrpy(spec.T_tcp_sensor)
     T_sensor_tcp = invert(T_tcp_sensor)
     path = np.asarray(task.path, float)
-    poses = scan_poses(path, task.standoff_mm)
+    try:
+        poses = scan_poses(path, task.standoff_mm, lead_mm=LEAD_MM)
+    except VisionError as exc:
+        raise RoutineError(str(exc)) from None
     speed = min(task.speed_mm_s, ctx.profile.speeds.max_mm_s)
     above = poses[0].copy()
     above[2, 3] += 50.0
@@ -84,20 +63,11 @@ def run(ctx: RunContext) -> str:
         p = ctx.artifact_path(f"tape/task{i}.npz")
         rec.save(p)
         files["profiles"] = f"tape/task{i}.npz"
-    results = []
-    slices = windows(rec.t, task.window_s)
-    for w in slices:
-        win = analyse_window(
-            rec.t[w],
-            rec.points[w],
-            path,
-            max_curvature_per_mm=task.max_curvature_per_mm,
-            buckle_mm=task.buckle_mm,
-        )
-        results.append(win.to_json())
+    analysis = analyse_recording(rec, path, task.window_s, task.max_curvature_per_mm, task.buckle_mm)
+    results = analysis.to_json()["windows"]
     report = _report(i, task, rec, results)
     report["files"] = files
-    ctx.inspection_results[i] = {"windows": results, "recording": rec, "slices": slices}
+    ctx.inspection_results[i] = {"windows": results, "recording": rec, "slices": analysis.slices}
     ctx.inspection_reports.append(report)
     ctx.progress.inspected_tasks.append(i)
     ctx.event("tape_inspected", **{k: v for k, v in report.items() if k != "windows"})

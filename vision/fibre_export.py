@@ -6,8 +6,9 @@ what the people downstream open: a table for a spreadsheet, a legacy VTK file fo
 input fragment (nodes, S4R shells, a distribution of local material orientations) for the analyst, and
 the colour image with the elements and fibres drawn on it for whoever checks the inspection.
 
-Everything here is pure: each function returns a string or an array; the caller writes the files.
-Lengths in mm in the base frame; angles in degrees as in :class:`vision.fibre_map.ElementResult`
+:func:`inspect_frames` runs the inspection on frames and :func:`export` writes all of these, into a folder
+or through the caller's writer (a run's store); every other function is pure and returns a string or an
+array. Lengths in mm in the base frame; angles in degrees as in :class:`vision.fibre_map.ElementResult`
 (in the element's tangent plane, from the projection of the base x axis onto it, counter-clockwise
 about the normal, in (-90, 90]); fibre directions are unit 3D vectors, axial (d and -d are the same
 fibre system).
@@ -18,14 +19,19 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
 
 from vision.camera import project
-from vision.errors import VisionError
-from vision.fibre_map import RANKS, ElementResult, FibreInspection
+from vision.errors import NoValidDepth, VisionError
+from vision.fibre_map import RANKS, ElementResult, FibreInspection, inspect_fibre
+from vision.overlay import save_png
 from vision.poses import invert, transform_points
 
 #: At most this many fibre systems per element go into the table and the VTK file.
@@ -472,3 +478,86 @@ def _legend(img: np.ndarray, view: int, thick: int) -> None:
         else:
             cv2.line(img, (x0 + 8, yc), (x0 + 8 + row, yc), colour, thick + 1, cv2.LINE_AA)
         cv2.putText(img, text, (x0 + 16 + row, yc + row // 4), font, scale, colour, 1, cv2.LINE_AA)
+
+
+# ------------------------------------------------------------------------------------ the pipeline
+
+
+def require_depth(frames: Sequence, names: Sequence[str]) -> None:
+    """Raise :class:`NoValidDepth` naming the first of ``frames`` (called ``names``) without a pixel of depth."""
+    for name, f in zip(names, frames, strict=True):
+        if not np.any(f.depth_mm > 0):
+            raise NoValidDepth(f"{name}: the frame has no valid depth (every depth_mm pixel is 0): nothing to mesh")
+
+
+def inspect_frames(
+    frames: Sequence,
+    element_mm: float = 10.0,
+    space: tuple | None = None,
+    good_deg: float = 45.0,
+    acceptable_deg: float = 65.0,
+    max_systems: int = 3,
+) -> FibreInspection:
+    """The fibre inspection of ``frames`` (each with its ``T_base_cam``, from one or more views): their points
+    merged in the base frame and cropped to ``space = (lo_xyz, hi_xyz)`` (default: every point), meshed into
+    elements of ``element_mm``, each ranked by its view angle (``good_deg``, ``acceptable_deg``) and read for
+    up to ``max_systems`` fibre systems in its best view (:func:`vision.fibre_map.inspect_fibre`)."""
+    box = None if space is None else (np.asarray(space[0], float), np.asarray(space[1], float))
+    return inspect_fibre(frames, box, element_mm, good_deg, acceptable_deg, max_systems=max_systems)
+
+
+class FibreWriter(Protocol):
+    """Where :func:`export` puts its outputs; each method returns what it wrote (a path), or None when the
+    writer keeps no such output."""
+
+    def text(self, name: str, text: str) -> str | None: ...
+
+    def image(self, view: int, rgb: np.ndarray) -> str | None: ...
+
+
+class FolderWriter:
+    """A :class:`FibreWriter` into a folder (made if need be): the texts by their names, the overlay of view
+    ``v`` as ``overlay_<v:03d>.png``; it returns the paths written."""
+
+    def __init__(self, folder: str | os.PathLike[str]) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def text(self, name: str, text: str) -> str:
+        path = self.folder / name
+        path.write_text(text)
+        return str(path)
+
+    def image(self, view: int, rgb: np.ndarray) -> str:
+        path = self.folder / f"overlay_{view:03d}.png"
+        save_png(path, rgb)
+        return str(path)
+
+
+def export(
+    inspection: FibreInspection,
+    frames: Sequence,
+    to: str | os.PathLike[str] | FibreWriter,
+    title: str = "fibre orientation",
+    every_view: bool = True,
+) -> dict[str, str]:
+    """Write an inspection's outputs: the element table as ``elements.csv`` (:func:`to_csv`) and
+    ``elements.json`` (:meth:`FibreInspection.to_json`), the mesh for ParaView as ``surface.vtk``
+    (:func:`to_vtk`, with ``title``), the Abaqus fragment as ``orientations.inp`` (:func:`to_abaqus`), then
+    the :func:`overlay` of each of ``frames`` (the inspection's views; without ``every_view`` only of those an
+    element was read in).
+
+    ``to`` is a folder (:class:`FolderWriter`) or a :class:`FibreWriter`. Returns what was written, by key:
+    ``csv``, ``json``, ``vtk``, ``abaqus`` and ``overlay_<view>``. The writer's ``OSError`` is the caller's.
+    """
+    writer = FolderWriter(to) if isinstance(to, (str, os.PathLike)) else to
+    files = {
+        "csv": writer.text("elements.csv", to_csv(inspection)),
+        "json": writer.text("elements.json", json.dumps(inspection.to_json()) + "\n"),
+        "vtk": writer.text("surface.vtk", to_vtk(inspection, title=title)),
+        "abaqus": writer.text("orientations.inp", to_abaqus(inspection)),
+    }
+    for v, f in enumerate(frames):
+        if every_view or any(r.view == v for r in inspection.results):
+            files[f"overlay_{v}"] = writer.image(v, overlay(f.color, f.K, f.T_base_cam, inspection, v, f.dist))
+    return {k: w for k, w in files.items() if w is not None}

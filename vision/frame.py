@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -114,14 +115,7 @@ class Frame:
     def load(cls, path: str | os.PathLike[str]) -> Frame:
         """Read and check a frame file; any deviation from the contract raises :class:`FrameError`."""
         name = str(path)
-        arrays = read_npz(path, FrameError, "frame file")
-        missing = [k for k in REQUIRED_KEYS if k not in arrays]
-        if missing:
-            raise FrameError(
-                f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
-                f"(a frame file needs {', '.join(REQUIRED_KEYS)})",
-                name,
-            )
+        arrays = read_npz(path, FrameError, "frame file", REQUIRED_KEYS)
         try:
             validate_arrays(arrays["depth_mm"], arrays["color"], arrays["K"], arrays["T_base_cam"])
         except FrameError as exc:
@@ -157,16 +151,27 @@ def write_npz(path: str | os.PathLike[str], arrays: dict[str, Any]) -> Path:
     return path
 
 
-def read_npz(path: str | os.PathLike[str], error: type[FileContractError], what: str) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz``; a missing or unreadable file raises ``error`` naming it as ``what``."""
+def read_npz(
+    path: str | os.PathLike[str], error: type[FileContractError], what: str, required: Sequence[str] = ()
+) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` that holds at least the keys ``required``; a missing or unreadable file, or
+    one without a required key, raises ``error`` naming the file and calling it ``what`` (a "frame file")."""
     name = str(path)
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+            arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise error("no such file", name) from None
     except Exception as exc:  # not a zip, truncated, pickled object arrays, a directory...
         raise error(f"not a readable .npz {what} ({type(exc).__name__}: {exc})", name) from exc
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise error(
+            f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
+            f"(a {what} needs {', '.join(required)})",
+            name,
+        )
+    return arrays
 
 
 def validate_arrays(depth_mm: np.ndarray, color: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray) -> None:

@@ -148,14 +148,7 @@ class ProfileRecording:
     def load(cls, path: str | os.PathLike[str]) -> ProfileRecording:
         """Read and check a recording; any deviation from the contract raises :class:`ProfileFileError`."""
         name = str(path)
-        arrays = read_npz(path, ProfileFileError, "profile recording")
-        missing = [k for k in REQUIRED_KEYS if k not in arrays]
-        if missing:
-            raise ProfileFileError(
-                f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
-                f"(a profile recording needs {', '.join(REQUIRED_KEYS)})",
-                name,
-            )
+        arrays = read_npz(path, ProfileFileError, "profile recording", REQUIRED_KEYS)
         try:
             return cls(
                 t=arrays["t"],

@@ -19,6 +19,7 @@ sensor saw nothing — is analysed as the paper does:
 7. the lateral offset of the tape's centre line against a planned path, or its own least-squares line.
 
 A window whose segmentation fails (no tape in most profiles, or edges that make no sense) says so.
+:func:`analyse_recording` analyses a whole recording so, window by window.
 Every step works on all profiles at once (masked closed-form line fits, comparisons and ``argmax``
 instead of per-profile loops): a 200 x 1280 window (2 s of profiles) takes some 15 to 20 ms on one core.
 
@@ -57,6 +58,7 @@ import cv2
 import numpy as np
 
 from vision.errors import VisionError
+from vision.profiles import ProfileRecording, windows
 
 CURVATURE_SPAN_MM = 20.0
 """Length of edge (mm along the tape) each local cubic is fitted over: the curvature's resolution. A
@@ -476,13 +478,8 @@ def analyse_window(
     ``max_curvature_per_mm`` is the edge curvature past which an in-plane buckle is reported,
     ``buckle_mm`` how far a profile's tape may stand off the window's typical thickness.
     """
-    points = np.asarray(points, float)
-    t = np.asarray(t, float)
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise VisionError(f"tape: points must be (N profiles, P points, 3), got {points.shape}")
+    t, points = _window_arrays(t, points)
     n = points.shape[0]
-    if n == 0 or t.shape != (n,):
-        raise VisionError(f"tape: t must be (N,) for N = {n} profiles (N > 0), got shape {t.shape}")
     win = TapeWindow(float(t[0]), float(t[-1]), None, None, None, None, profiles=n)
     try:
         labels, lev = _segment(points)
@@ -492,67 +489,125 @@ def analyse_window(
     left, right, thick, seen = _edges(points, labels, lev)
     ok = np.isfinite(left[:, 0]) & np.isfinite(right[:, 0]) & np.isfinite(thick)
     win.profiles_with_tape = int(ok.sum())
+    good, failed = _consistent_profiles(points, left, right, ok)
+    if failed is not None:
+        win.defects.append(failed)
+        return win
+    centre = (left + right) / 2.0
+    gaps = _gaps(points, labels, seen)
+    stand_off, buckles = _thickness_defects(thick, good, centre, buckle_mm)
+    win.defects.extend(buckles)
+    win.defects.extend(gaps)  # listed after the buckles
+    flat = good & ~stand_off
+    if not flat.any():
+        return win
+    win.thickness_mm = float(np.mean(thick[flat]))
+    fl = np.flatnonzero(flat)
+    cpts = centre[fl, :2]
+    mean, d, nrm = _tape_axes(cpts, (right - left)[fl, :2])
+    # the width across the tape's local direction (eq. 1)
+    win.width_mm = float(np.mean(_across((right - left)[fl], (cpts - mean) @ d, (cpts - mean) @ nrm, d, nrm)))
+    win.max_curvature_per_mm, bends = _in_plane_buckles(
+        (left[fl, :2], right[fl, :2]), mean, d, nrm, max_curvature_per_mm
+    )
+    win.defects.extend(bends)
+    # lateral offset of the centre line
+    if path is not None:
+        win.lateral_offset_mm = float(np.mean(_signed_offset(cpts, np.asarray(path, float))))
+    else:
+        win.lateral_offset_mm = float(np.mean((cpts - mean) @ nrm))
+    return win
+
+
+def _window_arrays(t, points) -> tuple[np.ndarray, np.ndarray]:
+    """``t`` (N,) and ``points`` (N, P, 3) as float arrays, N > 0; else :class:`VisionError`."""
+    points = np.asarray(points, float)
+    t = np.asarray(t, float)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise VisionError(f"tape: points must be (N profiles, P points, 3), got {points.shape}")
+    n = points.shape[0]
+    if n == 0 or t.shape != (n,):
+        raise VisionError(f"tape: t must be (N,) for N = {n} profiles (N > 0), got shape {t.shape}")
+    return t, points
+
+
+def _consistent_profiles(points, left, right, ok) -> tuple[np.ndarray, Defect | None]:
+    """The profiles measured (``ok``) whose edge-to-edge chord is within 20 % of the median one, or a
+    "segmentation_failed" defect when fewer than half the profiles are measured, or than half of those agree."""
+    n = len(ok)
     if ok.sum() < max(1.0, 0.5 * n):
         with np.errstate(invalid="ignore"):
             c = np.nanmean(points.reshape(-1, 3), axis=0) if np.isfinite(points).any() else np.full(3, np.nan)
-        win.defects.append(Defect("segmentation_failed", float(c[0]), float(c[1])))
-        return win
+        return ok, Defect("segmentation_failed", float(c[0]), float(c[1]))
     chord = np.linalg.norm(right - left, axis=1)
     med = np.median(chord[ok])
     good = ok & (np.abs(chord - med) < 0.2 * med)
     if good.sum() < 0.5 * ok.sum():
-        win.defects.append(Defect("segmentation_failed", float(np.mean(left[ok, 0])), float(np.mean(left[ok, 1]))))
-        return win
-    # gaps: profiles between profiles with tape that see only background (listed after the buckles)
+        return good, Defect("segmentation_failed", float(np.mean(left[ok, 0])), float(np.mean(left[ok, 1])))
+    return good, None
+
+
+def _gaps(points: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> list[Defect]:
+    """Gaps: runs of profiles between profiles with tape that see only background."""
+    n = len(seen)
     first, last = np.flatnonzero(seen)[[0, -1]]
     has_bg = (labels == 0).sum(axis=1) >= 10
-    gaps = []
     inside = np.zeros(n, bool)
     inside[first + 1 : last] = True
+    gaps = []
     for run in _runs(has_bg & ~seen & inside):
         mids = np.array([points[i][np.isfinite(points[i]).all(axis=1)].mean(axis=0) for i in run])
         gaps.append(_stretch_defect("gap", mids))
-    centre = (left + right) / 2.0
-    # out-of-plane buckles: runs of profiles whose tape stands off the window's typical thickness; a run
-    # mostly about twice as thick is two layers of tape
+    return gaps
+
+
+def _thickness_defects(thick, good, centre, buckle_mm: float) -> tuple[np.ndarray, list[Defect]]:
+    """Out-of-plane buckles: runs of profiles whose tape stands off the window's typical thickness by more
+    than ``buckle_mm``; a run mostly about twice as thick is two layers of tape ("doubled"). Returns which
+    profiles stand off, and the defects."""
     th_med = float(np.median(thick[good]))
     stand_off = good & (np.abs(thick - th_med) > buckle_mm)
     gi = np.flatnonzero(good)
+    defects = []
     for run in _runs(stand_off[gi]):
         rows = gi[run]
         ratio = thick[rows] / th_med if th_med > 0 else np.zeros(len(rows))
         twice = (ratio >= DOUBLED_RATIO[0]) & (ratio <= DOUBLED_RATIO[1])
         kind = "doubled" if twice.mean() >= 0.75 else "out_of_plane_buckle"
-        win.defects.append(_stretch_defect(kind, centre[rows]))
-    win.defects.extend(gaps)
-    flat = good & ~stand_off
-    if not flat.any():
-        return win
-    win.thickness_mm = float(np.mean(thick[flat]))
-    # the tape's direction in the plane, and the width across its local direction (eq. 1)
-    fl = np.flatnonzero(flat)
-    cpts = centre[fl, :2]
+        defects.append(_stretch_defect(kind, centre[rows]))
+    return stand_off, defects
+
+
+def _tape_axes(cpts: np.ndarray, across: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tape's frame in the plane from its centre points ``cpts`` (M, 2): their mean, the direction along
+    the tape (their principal axis) and its normal to the left; a stretch too short to have a direction
+    takes the mean of the edge-to-edge vectors ``across`` (M, 2) as its normal."""
     mean = cpts.mean(axis=0)
-    if len(fl) >= 2 and np.ptp(cpts, axis=0).max() > 0.5:
+    if len(cpts) >= 2 and np.ptp(cpts, axis=0).max() > 0.5:
         _, _, vt = np.linalg.svd(cpts - mean, full_matrices=False)
         d = vt[0]
         nrm = np.array([-d[1], d[0]])
     else:  # too short a stretch to have a direction: across the profiles
-        nrm = np.mean((right - left)[fl, :2], axis=0)
+        nrm = np.mean(across, axis=0)
         nrm /= np.linalg.norm(nrm)
         d = np.array([nrm[1], -nrm[0]])
-    win.width_mm = float(np.mean(_across((right - left)[fl], (cpts - mean) @ d, (cpts - mean) @ nrm, d, nrm)))
-    # each edge's local cubics along the tape, and their curvature
+    return mean, d, nrm
+
+
+def _in_plane_buckles(edges_xy, mean, d, nrm, max_curvature_per_mm: float) -> tuple[float | None, list[Defect]]:
+    """Each edge's (left, right: (M, 2) each) local cubics along the tape and their curvature: the highest
+    (None where both edges are too short to fit), and an in-plane buckle for each stretch of tape where an
+    edge's curvature passes ``max_curvature_per_mm``."""
     edges = []
-    for edge in (left[fl, :2], right[fl, :2]):
+    for edge in edges_xy:
         se, ue = (edge - mean) @ d, (edge - mean) @ nrm
         o = np.argsort(se)
         edges.append((se[o], ue[o]))
     span = CURVATURE_SPAN_MM
     fits = [_local_curvature(se, ue, span, 0.1 * span) for se, ue in edges]
-    if any(f is not None for f in fits):
-        win.max_curvature_per_mm = max(float(f[1].max()) for f in fits if f is not None)
+    top = max(float(f[1].max()) for f in fits if f is not None) if any(f is not None for f in fits) else None
     hits = [(s_at, side) for side, f in enumerate(fits) if f is not None for s_at in f[0][f[1] > max_curvature_per_mm]]
+    defects = []
     for lo, hi, sides in _stretches(hits, span / 2.0):
         # where along the stretch: the most curved point of cubics half as long (noisier, but only placing it)
         at = []
@@ -564,13 +619,37 @@ def analyse_window(
                 at.append(mean + loc[0][i] * d + loc[2][i] * nrm)
         if at:
             xy = np.mean(at, axis=0)
-            win.defects.append(Defect("in_plane_buckle", float(xy[0]), float(xy[1])))
-    # lateral offset of the centre line
-    if path is not None:
-        win.lateral_offset_mm = float(np.mean(_signed_offset(cpts, np.asarray(path, float))))
-    else:
-        win.lateral_offset_mm = float(np.mean((cpts - mean) @ nrm))
-    return win
+            defects.append(Defect("in_plane_buckle", float(xy[0]), float(xy[1])))
+    return top, defects
+
+
+@dataclass
+class RecordingAnalysis:
+    """A recording analysed window by window: ``slices`` into its profiles (:func:`vision.profiles.windows`)
+    and the :class:`TapeWindow` of each."""
+
+    slices: list[slice]
+    windows: list[TapeWindow]
+
+    def to_json(self) -> dict:
+        """``{"windows": [...]}``, each window as :meth:`TapeWindow.to_json`."""
+        return {"windows": [w.to_json() for w in self.windows]}
+
+
+def analyse_recording(
+    recording: ProfileRecording,
+    path: np.ndarray | None = None,
+    window_s: float = 2.0,
+    max_curvature_per_mm: float = 0.002,
+    buckle_mm: float = 0.05,
+) -> RecordingAnalysis:
+    """Every window of ``window_s`` of a recording (:func:`vision.profiles.windows`) analysed against the
+    planned centre line ``path`` (or, without it, the tape's own line) by :func:`analyse_window`."""
+    slices = windows(recording.t, window_s)
+    return RecordingAnalysis(
+        slices,
+        [analyse_window(recording.t[w], recording.points[w], path, max_curvature_per_mm, buckle_mm) for w in slices],
+    )
 
 
 def _across(v: np.ndarray, s: np.ndarray, u: np.ndarray, d: np.ndarray, nrm: np.ndarray) -> np.ndarray:

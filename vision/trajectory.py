@@ -20,10 +20,13 @@ array([[  0.7071,  -0.7071,   0.    ,   5.    ],
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from vision.errors import VisionError
+from vision.poses import make_pose
 from vision.profiles import ProfileBatch, ProfileRecording, rigid_mask
 
 #: How far (s) a query may lie outside the sampled span and still be answered, with the end pose held.
@@ -148,3 +151,69 @@ def profile_recording(
     and the sensor poses kept beside the points."""
     T = sensor_poses(batch.t, t_pose, T_pose, T_tcp_sensor, **kwargs)
     return ProfileRecording(t=batch.t, points=place_profiles(batch.xz, T), xz=batch.xz, T_base_sensor=T)
+
+
+def scan_poses(
+    path_xyz: np.ndarray,
+    standoff_mm: float,
+    surface_z: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    step_mm: float | None = None,
+    s_range: tuple[float, float] | None = None,
+    lead_mm: float = 0.0,
+) -> list[np.ndarray]:
+    """Sensor poses ``T_base_sensor`` to scan along a path: the polyline ``path_xyz`` (K >= 2, 2 or 3) mm in
+    the base frame, from arc length (in x-y) ``s_range[0]`` to ``s_range[1]`` (default: all of it).
+
+    Each pose looks straight down from ``standoff_mm`` above the surface, the laser line (sensor x) across
+    the path pointing left, sensor y along it. The surface is ``surface_z(x, y)`` (mm) where given (the tool
+    the tape lies on), else the path's own z, linear between its points. The poses are at the range's ends
+    and at the path's points within it; interior points take the mean direction of their two segments.
+    Every stretch between them is cut into pieces of at most ``step_mm`` (default: not cut), so that the
+    standoff follows a curved surface. The first and last poses are then led ``lead_mm`` further, along the
+    path's direction there, at the same height (so that a scan sees the tape's ends).
+
+    Raises :class:`VisionError` for a path with a repeated point or a range outside it.
+    """
+    p = np.asarray(path_xyz, float)
+    if p.ndim != 2 or p.shape[1] not in (2, 3) or len(p) < 2:
+        raise VisionError(f"scan_poses: the path must be (K >= 2, 2 or 3) points, got shape {p.shape}")
+    seg = np.diff(p[:, :2], axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    if np.any(lengths < 1e-6):
+        raise VisionError("the tape path has a repeated point")
+    d = seg / lengths[:, None]
+    length = float(lengths.sum())
+    knots = np.r_[0.0, np.cumsum(lengths)[:-1], length]  # arc length at each point of the path
+    lo, hi = (0.0, length) if s_range is None else (float(s_range[0]), float(s_range[1]))
+    if not 0.0 <= lo < hi <= length:
+        raise VisionError(f"scan range {lo}..{hi} mm is not within the path's 0..{length:g} mm")
+    s_all = _stations(knots, lo, hi, np.inf if step_mm is None else float(step_mm))
+    out = []
+    for i, s in enumerate(s_all):
+        k = int(np.clip(np.searchsorted(knots, s, side="right") - 1, 0, len(d) - 1))  # the segment s is on
+        xy = p[-1, :2] if s >= length else p[k, :2] + (s - knots[k]) * d[k]
+        z = np.interp(s, knots, p[:, 2]) if p.shape[1] == 3 else 0.0
+        at_knot = np.isclose(s, knots)
+        j = int(np.argmax(at_knot))
+        if at_knot.any() and 0 < i < len(s_all) - 1 and 0 < j < len(knots) - 1:
+            u = (d[j - 1] + d[j]) / np.linalg.norm(d[j - 1] + d[j])
+        else:
+            u = d[int(np.clip(np.searchsorted(knots, min(s, length - 1e-9), side="right") - 1, 0, len(d) - 1))]
+        if lead_mm and i in (0, len(s_all) - 1):
+            xy = xy - lead_mm * u if i == 0 else xy + lead_mm * u
+        if surface_z is not None:
+            z = surface_z(xy[0], xy[1])
+        R = np.column_stack([[-u[1], u[0], 0.0], [u[0], u[1], 0.0], [0.0, 0.0, -1.0]])
+        out.append(make_pose(R, np.array([xy[0], xy[1], z]) + np.array([0.0, 0.0, standoff_mm])))
+    return out
+
+
+def _stations(knots: np.ndarray, lo: float, hi: float, step: float) -> list[float]:
+    """Arc lengths from ``lo`` to ``hi``: both, the ``knots`` strictly between them and within the path's
+    ends, and points cutting each stretch between those into pieces of at most ``step``."""
+    inner = knots[(knots > max(lo, knots[0])) & (knots < min(hi, knots[-1]))]
+    s_all = [lo]
+    for a, b in zip([lo, *inner], [*inner, hi], strict=True):
+        n = max(1, int(np.ceil((b - a) / step))) if np.isfinite(step) else 1
+        s_all += [float(v) for v in np.linspace(a, b, n + 1)[1:]]
+    return s_all

@@ -18,14 +18,15 @@ from drivers.sim.robot import SimRobot
 from drivers.world.scene import Scene
 from drivers.world.tape import SimTape
 from drivers.world.world import SimTool, SimWorld
-from vision.poses import invert, make_pose, pose_from_xyzrpy
+from vision.poses import invert, pose_from_xyzrpy
 from vision.profiles import ProfileRecording
 from vision.trajectory import profile_recording
+from vision.trajectory import scan_poses as trajectory_scan_poses
 
 
 @dataclass
 class ScanCell:
-    """A simulated scanning cell: world, robot (connected), profiler (connected), pose stream and tape."""
+    """A simulated scanning cell: world, robot (connected), profiler (connected), pose stream (connected) and tape."""
 
     world: SimWorld
     robot: SimRobot
@@ -79,43 +80,21 @@ def build_scan_cell(
         **profiler_kwargs,
     )
     profiler.connect()
-    return ScanCell(world, robot, profiler, SimPoseStream(robot, pose_rate_hz), tape)
+    pose_stream = SimPoseStream(robot, pose_rate_hz)
+    pose_stream.connect()
+    return ScanCell(world, robot, profiler, pose_stream, tape)
 
 
 def scan_poses(
     tape: SimTape, standoff_mm: float, step_mm: float | None = None, s_range: tuple[float, float] | None = None
 ) -> list[np.ndarray]:
     """Sensor poses ``T_base_sensor`` along the tape's path from arc length ``s_range[0]`` to ``s_range[1]``
-    (default: all of it): looking straight down from ``standoff_mm`` above the tool surface, the laser line
-    (sensor x) across the path pointing left, sensor y along it. Interior vertices take the mean direction
-    of their two segments; on a curved tool the path is cut into pieces of at most ``step_mm`` (default
-    10 mm) so the standoff follows the surface."""
+    (default: all of it), ``standoff_mm`` above the true tool surface
+    (:func:`vision.trajectory.scan_poses`); on a curved tool the path is cut into pieces of at most
+    ``step_mm`` (default 10 mm) so the standoff follows the surface."""
     curved = any(k != 0.0 for k in tape.tool_curvature_per_mm)
-    step = step_mm if step_mm is not None else (10.0 if curved else np.inf)
-    lo, hi = (0.0, tape.length_mm) if s_range is None else (float(s_range[0]), float(s_range[1]))
-    if not 0.0 <= lo < hi <= tape.length_mm:
-        raise ValueError(f"scan range {lo}..{hi} mm is not within the path's 0..{tape.length_mm:g} mm")
-    s_knots = np.r_[tape._s0, tape.length_mm]
-    inner = s_knots[(s_knots > lo) & (s_knots < hi)]
-    s_all = [lo]
-    for a, b in zip([lo, *inner], [*inner, hi], strict=True):
-        n = max(1, int(np.ceil((b - a) / step))) if np.isfinite(step) else 1
-        s_all += list(np.linspace(a, b, n + 1)[1:])
-    out = []
-    for i, s in enumerate(s_all):
-        at_knot = np.isclose(s, s_knots)
-        if at_knot.any() and 0 < i < len(s_all) - 1 and 0 < int(np.argmax(at_knot)) < len(s_knots) - 1:
-            k = int(np.argmax(at_knot))
-            d = tape._d[k - 1] + tape._d[k]
-            d = d / np.linalg.norm(d)
-        else:
-            d = tape.direction(min(s, tape.length_mm - 1e-9))
-        n_left = np.array([-d[1], d[0], 0.0])
-        y_axis = np.array([d[0], d[1], 0.0])
-        R = np.column_stack([n_left, y_axis, [0.0, 0.0, -1.0]])
-        p = tape.point(np.array(s))
-        out.append(make_pose(R, p + np.array([0.0, 0.0, standoff_mm])))
-    return out
+    step = step_mm if step_mm is not None else (10.0 if curved else None)
+    return trajectory_scan_poses(tape.path, standoff_mm, surface_z=tape.surface_z, step_mm=step, s_range=s_range)
 
 
 def scan_tape(

@@ -1,11 +1,14 @@
 """The command line, in-process: sim-frame -> detect, and bad input."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from cell.cli import main
+from drivers.world.render import default_intrinsics, sim_intrinsics
 from vision.frame import Frame
 
 SCENE = "drivers/world/scenes/demo_pickup.yaml"
@@ -46,7 +49,20 @@ def test_sim_frame_truth_output(tmp_path, capsys):
     assert main([*args, "--width", "640", "--height", "360", "--truth", str(truth)]) == 0
     parts = json.loads(truth.read_text())["parts"]
     assert len(parts) == 7 and sum(p["fully_visible"] for p in parts) == 5
-    assert Frame.load(tmp_path / "f.npz").shape == (360, 640)
+    f = Frame.load(tmp_path / "f.npz")
+    assert f.shape == (360, 640)
+    # the D435's field of view at the other size, the principal point at the image centre (as the dry runs)
+    assert np.allclose(f.K, sim_intrinsics(640, 360)[0]) and (f.K[0, 2], f.K[1, 2]) == (319.5, 179.5)
+
+
+def test_the_default_frame_has_the_d435s_intrinsics(frame_file):
+    assert np.array_equal(Frame.load(frame_file).K, default_intrinsics()[0])
+
+
+def test_python_m_cell_cli_is_the_command():
+    done = subprocess.run([sys.executable, "-m", "cell.cli", "--help"], capture_output=True, text=True, check=False)
+    assert done.returncode == 0 and done.stdout.startswith("usage: cell ")
+    assert "inspect" in done.stdout and done.stderr == ""
 
 
 def _bad_npz(tmp_path):

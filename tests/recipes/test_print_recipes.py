@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from recipes.errors import RecipeError
-from recipes.loader import load_recipe, read_toolpath_csv, toolpath_of
+from recipes.loader import load_recipe, read_points_csv, read_toolpath_csv, toolpath_of
 from recipes.tensile_mesh import crossings, tensile_mesh
 
 EXAMPLE = "recipes/tensile_mesh_print.yaml"
@@ -35,6 +35,37 @@ def test_a_broken_toolpath_csv_names_every_bad_line(tmp_path):
     p.write_text("line,x,y\n")
     with pytest.raises(RecipeError, match="expected the header polyline,x,y,z"):
         read_toolpath_csv(p)
+
+
+def test_a_toolpath_csv_may_hold_comments_and_blank_lines(tmp_path):
+    p = tmp_path / "path.csv"
+    p.write_text("# a mesh\npolyline,x,y,z\nA,0,0,1\n\n# the second line\nB,5,5,1\nA,10,0,1\nB,5,15,1\n")
+    a, b = read_toolpath_csv(p)
+    assert a.tolist() == [[0, 0, 1], [10, 0, 1]] and b.tolist() == [[5, 5, 1], [5, 15, 1]]
+    with pytest.raises(RecipeError, match="no such file"):
+        read_toolpath_csv(tmp_path / "none.csv")
+
+
+def test_a_path_csv_is_x_y_z_rows_with_an_optional_header(tmp_path):
+    p = tmp_path / "path.csv"
+    for text in ("x,y,z\n300,0,0\n900,0,0\n", "# plan\n300, 0, 0\n\n900,0,0\n"):
+        p.write_text(text)
+        (path,) = read_points_csv(p)
+        assert path.tolist() == [[300, 0, 0], [900, 0, 0]]
+    p.write_text("x,y,z\n300,0\n900,0,0\nfoo,1,2\n1,2,inf\n")
+    with pytest.raises(RecipeError) as err:
+        read_points_csv(p)
+    assert err.value.problems[0].line == 2
+    assert [str(q) for q in err.value.problems] == [
+        f"{p}:2: expected three finite numbers x,y,z, got '300,0'",
+        f"{p}:4: expected x,y,z numbers in mm, got 'foo,1,2'",
+        f"{p}:5: expected three finite numbers x,y,z, got '1,2,inf'",
+    ]  # and no word on the number of points: the refused rows may be the missing ones
+    p.write_text("x,y,z\n300,0,0\n")
+    with pytest.raises(RecipeError, match="a path needs at least two x,y,z points, found 1"):
+        read_points_csv(p)
+    with pytest.raises(FileNotFoundError):
+        read_points_csv(tmp_path / "none.csv")
 
 
 def _recipe(tmp_path, task: str) -> str:

@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 from vision.camera import intrinsics, project_from_base
-from vision.errors import VisionError
+from vision.errors import NoValidDepth, VisionError
 from vision.fibre_export import (
     COLUMNS,
     abaqus_axes,
+    export,
     overlay,
+    require_depth,
     table_rows,
     to_abaqus,
     to_csv,
@@ -20,6 +22,7 @@ from vision.fibre_export import (
     to_vtk,
 )
 from vision.fibre_map import ElementResult, FibreInspection, tangent_frames
+from vision.frame import Frame
 from vision.poses import make_pose
 from vision.surface import SurfaceMesh
 
@@ -448,3 +451,61 @@ def test_a_fibre_direction_has_one_colour_whatever_its_system_number():
     (u, v) = _px(c + 2.5 * d)[0]  # on element 0's first fibre line, away from the outline
     want = np.array(angle_colour(ins.results[0].angles_deg[0]))
     assert np.abs(out[v, u].astype(int) - want).max() < 60
+
+
+# -------------------------------------------------------------------------------------------- export
+
+
+def _frame(depth_mm: float = 300.0) -> Frame:
+    return Frame(np.full(SHAPE[:2], depth_mm, np.float32), np.zeros(SHAPE, np.uint8), K, T_ABOVE)
+
+
+def test_export_into_a_folder_writes_every_output_and_an_overlay_of_every_view(tmp_path):
+    ins = _inspection()
+    frames = [_frame(), _frame(), _frame()]  # view 2: no element was read in it
+    files = export(ins, frames, tmp_path / "out")
+    names = ["elements.csv", "elements.json", "surface.vtk", "orientations.inp"]
+    assert files == {
+        **{k: str(tmp_path / "out" / n) for k, n in zip(("csv", "json", "vtk", "abaqus"), names, strict=True)},
+        **{f"overlay_{v}": str(tmp_path / "out" / f"overlay_{v:03d}.png") for v in range(3)},
+    }
+    assert (tmp_path / "out" / "elements.csv").read_text() == to_csv(ins)
+    assert json.loads((tmp_path / "out" / "elements.json").read_text()) == ins.to_json()
+    assert (tmp_path / "out" / "surface.vtk").read_text() == to_vtk(ins)
+    assert (tmp_path / "out" / "orientations.inp").read_text() == to_abaqus(ins)
+    assert all((tmp_path / "out" / f"overlay_{v:03d}.png").stat().st_size > 1000 for v in range(3))
+
+
+class _Writer:
+    """Keeps what it is given; keeps no texts when ``texts`` is False."""
+
+    def __init__(self, texts: bool = True) -> None:
+        self.texts, self.kept = texts, {}
+
+    def text(self, name, text):
+        if not self.texts:
+            return None
+        self.kept[name] = text
+        return f"t/{name}"
+
+    def image(self, view, rgb):
+        self.kept[view] = rgb
+        return f"i/{view}"
+
+
+def test_export_through_a_writer_with_a_title_and_only_the_views_read_in():
+    ins = _inspection()
+    w = _Writer()
+    files = export(ins, [_frame(), _frame(), _frame()], w, title="task 3", every_view=False)
+    assert list(files) == ["csv", "json", "vtk", "abaqus", "overlay_0", "overlay_1"]
+    assert files["vtk"] == "t/surface.vtk" and files["overlay_1"] == "i/1"
+    assert w.kept["surface.vtk"].splitlines()[1] == "task 3"
+    assert np.array_equal(w.kept[0], overlay(np.zeros(SHAPE, np.uint8), K, T_ABOVE, ins, 0))
+    # a writer that keeps no texts: only the overlays are reported
+    assert list(export(ins, [_frame()], _Writer(texts=False))) == ["overlay_0"]
+
+
+def test_a_frame_without_depth_is_named():
+    require_depth([_frame(), _frame()], ["a.npz", "b.npz"])
+    with pytest.raises(NoValidDepth, match=r"^b\.npz: the frame has no valid depth"):
+        require_depth([_frame(), _frame(0.0)], ["a.npz", "b.npz"])

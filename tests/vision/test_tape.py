@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from vision.errors import VisionError
+from vision.profiles import ProfileRecording, windows
 from vision.segments import nearest_on_segment
-from vision.tape import _signed_offset, analyse_window
+from vision.tape import _signed_offset, analyse_recording, analyse_window
 
 
 def _scan(
@@ -229,3 +230,16 @@ def test_signed_offset_is_the_nearest_segments_for_many_points_at_once():
 
     np.testing.assert_allclose(_signed_offset(pts, path), [one(p) for p in pts], atol=1e-9)
     assert _signed_offset(np.array([0.0, 1.0]), np.array([[0.0, 0.0], [1.0, 0.0]])) == pytest.approx(1.0)
+
+
+def test_a_recording_is_analysed_window_by_window():
+    t, pts = _scan(n=450, gap=(60.0, 62.0))  # 4.5 s: two windows, the last with the 0.5 s tail
+    rec = ProfileRecording(t, pts)
+    got = analyse_recording(rec, _path(), window_s=2.0, max_curvature_per_mm=0.003, buckle_mm=0.04)
+    assert got.slices == windows(t, 2.0) == [slice(0, 200), slice(200, 450)]
+    for w, sl in zip(got.windows, got.slices, strict=True):
+        assert w == analyse_window(t[sl], pts[sl], _path(), max_curvature_per_mm=0.003, buckle_mm=0.04)
+    assert got.to_json() == {"windows": [w.to_json() for w in got.windows]}
+    assert [d["kind"] for d in got.to_json()["windows"][1]["defects"]] == ["gap"]
+    own = analyse_recording(rec)  # against the tape's own line
+    assert abs(own.windows[0].lateral_offset_mm) < 0.05

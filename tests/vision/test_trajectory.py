@@ -12,6 +12,7 @@ from vision.trajectory import (
     interpolate_poses,
     profile_recording,
     profiles_to_base,
+    scan_poses,
     sensor_poses,
 )
 
@@ -124,3 +125,40 @@ def test_a_bad_mounting_is_refused():
     batch = ProfileBatch(np.array([0.5]), np.zeros((1, 3, 2)))
     with pytest.raises(VisionError, match="T_tcp_sensor"):
         profiles_to_base(batch, np.array([0.0, 1.0]), np.stack([np.eye(4)] * 2), np.ones((4, 4)))
+
+
+def test_scan_poses_follow_a_bent_path_looking_down_the_line_across_it():
+    path = np.array([[0.0, 0.0, 5.0], [100.0, 0.0, 5.0], [100.0, 100.0, 15.0]])
+    poses = scan_poses(path, 80.0, lead_mm=10.0)
+    assert len(poses) == 3
+    # led 10 mm beyond the ends along the path, at the ends' height; the corner at its own point
+    assert np.allclose([T[:3, 3] for T in poses], [[-10.0, 0.0, 85.0], [100.0, 0.0, 85.0], [100.0, 110.0, 95.0]])
+    for T, along in zip(poses, ([1.0, 0.0], np.array([1.0, 1.0]) / np.sqrt(2.0), [0.0, 1.0]), strict=True):
+        assert np.allclose(T[:3, 1], [*along, 0.0])  # sensor y along the path (the corner: the mean)
+        assert np.allclose(T[:3, 0], [-along[1], along[0], 0.0])  # the laser line across it, pointing left
+        assert np.allclose(T[:3, 2], [0.0, 0.0, -1.0])  # looking down
+
+
+def test_scan_poses_over_a_surface_in_steps_and_a_range():
+    path = np.array([[0.0, 0.0], [60.0, 0.0]])
+
+    def surface(x, y):
+        return 10.0 - x**2 / 4000.0
+
+    poses = scan_poses(path, 65.0, surface_z=surface, step_mm=10.0, s_range=(5.0, 55.0))
+    assert np.allclose([T[0, 3] for T in poses], [5, 15, 25, 35, 45, 55])
+    assert np.allclose([T[2, 3] for T in poses], [surface(T[0, 3], 0.0) + 65.0 for T in poses])
+    assert len(scan_poses(path, 65.0)) == 2  # not cut without a step
+
+
+@pytest.mark.parametrize(
+    ("path", "kw", "match"),
+    [
+        ([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [10.0, 0.0, 0.0]], {}, "repeated point"),
+        ([[0.0, 0.0, 0.0]], {}, "K >= 2"),
+        ([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]], {"s_range": (-1.0, 5.0)}, "not within the path's 0..10 mm"),
+    ],
+)
+def test_scan_poses_refuse_a_bad_path_or_range(path, kw, match):
+    with pytest.raises(VisionError, match=match):
+        scan_poses(np.array(path), 80.0, **kw)

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from drivers.errors import ConnectionLost, DriverError
-from drivers.protocols import PoseStream, Profiler
 from drivers.sim.profiler import motion_pose
 from drivers.sim.rig import DEFAULT_T_TCP_SENSOR, build_scan_cell, scan_poses
 from drivers.world.tape import SimTape, TapeDefect
@@ -39,13 +38,6 @@ def flat():
     t_start = cell.world.clock_s
     rec = cell.scan(standoff_mm=65.0, speed_mm_s=25.0)
     return tape, cell, rec, t_start
-
-
-def test_the_sim_devices_implement_the_protocols(flat):
-    _, cell, _, _ = flat
-    assert isinstance(cell.profiler, Profiler)
-    assert isinstance(cell.pose_stream, PoseStream)
-    assert cell.profiler.points_per_profile == 1280
 
 
 def test_a_straight_scan_of_a_flat_tape_gives_width_thickness_and_offset(flat):

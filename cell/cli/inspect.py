@@ -1,0 +1,113 @@
+"""``cell inspect fibre|tape``: offline inspection of frame files and laser profile recordings."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cell.cli._common import Parser, UsageError
+
+
+def register(sub) -> None:
+    """Add ``inspect`` and its subcommands to the subcommands ``sub``."""
+    ins = sub.add_parser("inspect", help="offline inspection: fibre orientation from frames, tape from profiles")
+    isub = ins.add_subparsers(dest="inspect_command", parser_class=Parser, metavar="WHAT", required=True)
+    fi = isub.add_parser("fibre", help="fibre orientation per surface element from frame files (.npz)")
+    fi.add_argument("frames", nargs="+", help="frame files (each with its T_base_cam), from one or more views")
+    fi.add_argument("--element-mm", type=float, default=10.0, help="element size of the surface mesh, mm")
+    fi.add_argument(
+        "--space",
+        type=float,
+        nargs=6,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="the space of interest in the base frame, mm (default: every point)",
+    )
+    fi.add_argument("--good-deg", type=float, default=45.0, help="view angle up to which an element is good")
+    fi.add_argument("--acceptable-deg", type=float, default=65.0, help="... acceptable (else not evaluated)")
+    fi.add_argument("-o", "--output", required=True, help="folder for the CSV, JSON, VTK, Abaqus and overlays")
+    fi.add_argument("--json", action="store_true", help="print the elements as JSON")
+    fi.set_defaults(func=_cmd_inspect_fibre)
+    ti = isub.add_parser("tape", help="tape geometry from a laser profile recording (.npz)")
+    ti.add_argument("profiles", help="recording: t (N,) s and points (N, P, 3) mm in the base frame")
+    ti.add_argument("--path", help="the planned centreline, x,y,z rows in mm (default: the tape's own line)")
+    ti.add_argument("--window-s", type=float, default=2.0, help="analysis window, seconds (the paper: 2)")
+    ti.add_argument("--json", action="store_true", help="print the windows as JSON")
+    ti.set_defaults(func=_cmd_inspect_tape)
+
+
+def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
+    from vision.fibre_export import export, inspect_frames, require_depth
+    from vision.frame import Frame
+
+    frames = [Frame.load(f) for f in args.frames]
+    require_depth(frames, args.frames)
+    space = None
+    if args.space is not None:
+        space = np.array(args.space[:3]), np.array(args.space[3:])
+        if np.any(space[0] >= space[1]):
+            raise UsageError("--space: give XMIN YMIN ZMIN XMAX YMAX ZMAX with each minimum below its maximum")
+    if not 0 < args.element_mm <= 1000:
+        raise UsageError(f"--element-mm {args.element_mm}: give a size in mm, above 0")
+    if not 0 < args.good_deg <= args.acceptable_deg < 90:
+        raise UsageError("--good-deg and --acceptable-deg: need 0 < good <= acceptable < 90")
+    t0 = time.perf_counter()
+    result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg)
+    seconds = time.perf_counter() - t0
+    out = Path(args.output)
+    try:
+        export(result, frames, out)
+    except OSError as exc:
+        raise UsageError(f"-o {out}: {exc}") from None
+    if args.json:
+        print(json.dumps(result.to_json()))
+    else:
+        ev = result.evaluated
+        systems = np.bincount([r.n_systems for r in ev], minlength=4) if ev else np.zeros(4, int)
+        print(
+            f"{len(result.results)} elements, {len(ev)} evaluated "
+            f"({sum(r.rank == 'good' for r in ev)} good) in {seconds:.2f} s; fibre systems 0/1/2/3: "
+            f"{'/'.join(str(int(n)) for n in systems[:4])}; written to {out}"
+        )
+    return 0
+
+
+def _planned_path(name: str) -> np.ndarray:
+    """``--path``: the planned centreline from its CSV file (:func:`recipes.loader.read_points_csv`)."""
+    from recipes.errors import RecipeError
+    from recipes.loader import read_points_csv
+
+    try:
+        (path,) = read_points_csv(name)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--path {name}: {getattr(exc, 'strerror', None) or exc}") from None
+    except RecipeError as exc:
+        raise UsageError(str(exc)) from None
+    return path
+
+
+def _cmd_inspect_tape(args: argparse.Namespace) -> int:
+    from vision.profiles import ProfileRecording
+    from vision.tape import analyse_recording
+
+    rec = ProfileRecording.load(args.profiles)
+    path = _planned_path(args.path) if args.path else None
+    if args.window_s <= 0:
+        raise UsageError(f"--window-s {args.window_s}: give a positive number of seconds")
+    doc = analyse_recording(rec, path, args.window_s).to_json()
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    for w in doc["windows"]:
+        defects = ", ".join(f"{d['kind']} at ({d['x']}, {d['y']})" for d in w["defects"]) or "none"
+        width = "-" if w["width_mm"] is None else f"{w['width_mm']:.3f}"
+        thick = "-" if w["thickness_mm"] is None else f"{w['thickness_mm']:.4f}"
+        lateral = "-" if w["lateral_offset_mm"] is None else f"{w['lateral_offset_mm']:+.3f}"
+        print(
+            f"{w['t0']:7.2f}-{w['t1']:7.2f} s  width {width} mm  thickness {thick} mm  "
+            f"lateral {lateral} mm  defects: {defects}"
+        )
+    return 0

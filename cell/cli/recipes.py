@@ -1,0 +1,62 @@
+"""``cell validate`` (a recipe and its cell profile), ``cell schema`` and ``cell machine``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+
+def register(sub) -> None:
+    """Add ``validate`` and ``schema`` to the subcommands ``sub``."""
+    v = sub.add_parser("validate", help="check a recipe and its cell profile; exit 0 or 2")
+    v.add_argument("recipe")
+    v.set_defaults(func=_cmd_validate)
+
+    sc = sub.add_parser("schema", help="print the JSON Schema of recipes and cell profiles")
+    sc.set_defaults(func=_cmd_schema)
+
+
+def register_machine(sub) -> None:
+    """Add ``machine`` to the subcommands ``sub`` (the last of ``cell --help``)."""
+    m = sub.add_parser("machine", help="print the state diagram (Mermaid)")
+    m.set_defaults(func=_cmd_machine)
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from recipes.loader import load_recipe, toolpath_of
+
+    loaded = load_recipe(args.recipe)
+    tasks = loaded.recipe.tasks
+    n = sum(len(t.targets or []) for t in tasks if t.kind == "pick_place")
+    rows = sum(1 for t in tasks if t.kind == "pick_place" and t.fill_rows)
+    prints = [t for t in tasks if t.kind == "print"]
+    printed = ""
+    if prints:
+        lines = [toolpath_of(t, args.recipe) for t in prints]
+        mm = sum(float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) for ls in lines for p in ls)
+        printed = f", {len(prints)} prints of {sum(len(ls) for ls in lines)} polylines, {mm:.0f} mm"
+    inspected = [t.inspect for t in tasks if t.kind == "inspect"]
+    if inspected:
+        kinds = ", ".join(f"{inspected.count(k)} {k}" for k in ("fibre", "tape") if k in inspected)
+        printed += f", inspections: {kinds}"
+    print(
+        f"{args.recipe}: ok ({len(tasks)} tasks, {n} fixed targets, {rows} row fills{printed}; "
+        f"cell {loaded.profile.name})"
+    )
+    return 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from recipes.schema import CellProfile, Recipe
+
+    print(json.dumps({"recipe": Recipe.model_json_schema(), "cell_profile": CellProfile.model_json_schema()}, indent=1))
+    return 0
+
+
+def _cmd_machine(args: argparse.Namespace) -> int:
+    from cell.machine import mermaid
+
+    print(mermaid())
+    return 0
