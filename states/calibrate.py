@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from states.context import RunContext
+from states.triggers import Trigger
 from vision.calibration import BoardSpec, calibrate_single_shot
 from vision.errors import CalibrationError
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
@@ -11,7 +12,7 @@ MAX_OFF_NOMINAL_MM = 15.0
 MAX_OFF_NOMINAL_DEG = 5.0
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     board = ctx.profile.chessboard
     ctx.travel(pose_from_xyzrpy(ctx.profile.poses.calibration) @ invert(ctx.T_tcp_cam()))
     n = len(ctx.progress.placements)
@@ -55,6 +56,4 @@ def run(ctx: RunContext) -> str:
         change_mm=round(dt, 3),
         change_deg=round(dr, 4),
     )
-    from states.home import work_trigger
-
-    return work_trigger(ctx)
+    return Trigger.CALIBRATED

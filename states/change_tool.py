@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from states.context import CLEARANCE_MM, RunContext
-from states.home import calibration_due, work_trigger
+from states.triggers import Trigger
 from vision.poses import pose_from_xyzrpy
 
 
@@ -20,7 +20,7 @@ def _rack_visit(ctx: RunContext, tool_name: str) -> None:
     ctx.approach(above)
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     task = ctx.task()
     assert task is not None
     old = ctx.progress.active_tool
@@ -31,4 +31,4 @@ def run(ctx: RunContext) -> str:
     _rack_visit(ctx, task.tool)  # take
     ctx.travel(pose_from_xyzrpy(ctx.profile.poses.home), joint=True)
     ctx.event("tool_changed", old=old, new=task.tool)
-    return "calibrate" if calibration_due(ctx) else work_trigger(ctx)
+    return Trigger.TOOL_CHANGED

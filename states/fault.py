@@ -1,11 +1,14 @@
-"""Fault: make the cell safe and say why. Nothing clever: stop, vacuum to the safe state, record."""
+"""Fault: make the cell safe and say why. Nothing clever: stop, vacuum to the safe state, record.
+
+It returns nothing: Fault is final, the machine fires nothing after it (a run goes on by resuming).
+"""
 
 from __future__ import annotations
 
 from states.context import RunContext
 
 
-def run(ctx: RunContext, reason: str) -> str:
+def run(ctx: RunContext, reason: str) -> None:
     safe = []
     try:
         ctx.robot.stop()
@@ -28,4 +31,3 @@ def run(ctx: RunContext, reason: str) -> str:
             safe.append(f"extruder not made safe: {type(exc).__name__}: {exc}")
     ctx.progress.faults.append(reason)
     ctx.event("fault", reason=reason, safe=safe)
-    return "stay"

@@ -14,6 +14,7 @@ import numpy as np
 
 from recipes.schema import FibreInspectTask
 from states.context import RoutineError, RunContext
+from states.triggers import Trigger
 from vision.errors import VisionError
 from vision.fibre_export import export, inspect_frames
 from vision.fibre_map import FibreInspection
@@ -87,4 +88,4 @@ def run(ctx: RunContext) -> str:
     ctx.inspection_reports.append(report)
     ctx.progress.inspected_tasks.append(i)
     ctx.event("fibre_inspected", **report)
-    return "next"
+    return Trigger.NEXT

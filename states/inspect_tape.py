@@ -14,6 +14,7 @@ import numpy as np
 
 from recipes.schema import TapeInspectTask
 from states.context import RoutineError, RunContext
+from states.triggers import Trigger
 from vision.errors import VisionError
 from vision.poses import invert, pose_from_xyzrpy
 from vision.tape import analyse_recording
@@ -71,7 +72,7 @@ def run(ctx: RunContext) -> str:
     ctx.inspection_reports.append(report)
     ctx.progress.inspected_tasks.append(i)
     ctx.event("tape_inspected", **{k: v for k, v in report.items() if k != "windows"})
-    return "next"
+    return Trigger.NEXT
 
 
 def _report(i: int, task: TapeInspectTask, rec, results: list[dict]) -> dict:

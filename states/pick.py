@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from states.context import RoutineError, RunContext
 from states.targets import allowed_materials
+from states.triggers import Trigger
 from vision.detect import DetectionParams, detect_materials
 from vision.materials import restrict
 from vision.overlay import draw_detections
@@ -25,7 +26,7 @@ def wanted(ctx: RunContext) -> list[str]:
     return list(allowed_materials(task, placed, p.rows.get(p.task), materials))
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     task = ctx.task()
     assert task is not None
     zone = ctx.profile.zone(task.zone)
@@ -45,7 +46,7 @@ def run(ctx: RunContext) -> str:
                 ctx.chosen = result.detections[0]  # highest first
                 d = ctx.chosen
                 ctx.event("chosen", material=d.material, **{k2: v for k2, v in d.to_json().items() if k2 != "material"})
-                return "verify"
+                return Trigger.CHOSEN
             ctx.progress.retries += 1
             ctx.event("no_match", overview=k, wanted=names, rejected=[r.reason for r in result.rejections])
     raise RoutineError(

@@ -6,6 +6,7 @@ import numpy as np
 
 from states.context import CLEARANCE_MM, PRESS_MM, Placement, RoutineError, RowState, RunContext, yaw_turn_deg
 from states.targets import advance_rows, commit_row, row_target
+from states.triggers import Trigger
 from vision.poses import invert, pose_from_xyzrpy, pose_to_xyzrpy
 
 
@@ -28,7 +29,7 @@ def next_target(ctx: RunContext, material_name: str) -> tuple[np.ndarray, int, i
     return row_target(task.fill_rows, state, materials[material_name], materials), index, state.row
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     p = ctx.progress
     if p.holding is None or p.T_tcp_part is None:
         raise RoutineError("Place without a part in hand")
@@ -59,4 +60,4 @@ def run(ctx: RunContext) -> str:
         commit_row(task.fill_rows, p.rows[p.task], material)
     ctx.approach(above)
     ctx.event("placed", task=p.task, material=material.name, target=index, row=row, planned=planned)
-    return "inspect"
+    return Trigger.PLACED

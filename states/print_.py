@@ -23,6 +23,7 @@ import numpy as np
 from recipes.loader import toolpath_of
 from recipes.schema import PrintTask
 from states.context import RoutineError, RunContext
+from states.triggers import Trigger
 from vision.deposit_map import DepositMap, GridSpec, SegmentParams
 from vision.poses import invert, make_pose, pose_from_xyzrpy
 from vision.print_quality import Alignment, find_crossing, rasterise, register
@@ -230,86 +231,120 @@ def _move(ctx: RunContext, job: PrintJob, q: np.ndarray, yaw: float, extrude: bo
     job.moves += 1
 
 
-def run(ctx: RunContext) -> str:
-    task = ctx.task()
-    assert isinstance(task, PrintTask)
-    if ctx.extruder is None:
-        raise RoutineError("a print task needs an extruder, and the cell has none connected")
+def _new_job(ctx: RunContext, task: PrintTask) -> PrintJob:
+    """The job of ``task``: its toolpath, and a deposit map of the bed that knows nothing yet."""
     bed = ctx.profile.bed
     T_bed = pose_from_xyzrpy(bed.pose)
     grid = GridSpec((0.0, 0.0), tuple(bed.size), task.map.cell_mm)
     dmap = DepositMap(grid, T_base_bed=T_bed, p_hit=task.map.p_hit, p_miss=task.map.p_miss, clamp=task.map.clamp)
     polylines = toolpath_of(task, ctx.loaded.recipe_path)
-    job = PrintJob(task, polylines, dmap, T_bed, np.zeros(grid.shape, bool), np.zeros(grid.shape, np.float32))
-    ctx.print_job = job
-    extruder = ctx.extruder
-    z_cam = abs(float(ctx.T_tcp_cam()[2, 3]))  # the camera's height above the nozzle tip
+    return PrintJob(task, polylines, dmap, T_bed, np.zeros(grid.shape, bool), np.zeros(grid.shape, np.float32))
 
+
+def _heat(ctx: RunContext, task: PrintTask) -> None:
+    """Heat the nozzle to the task's temperature, waiting for it."""
     reports = []
-    extruder.set_temperature(task.nozzle_temperature_c, wait=True, progress=lambda c, t: reports.append(c))
+    ctx.extruder.set_temperature(task.nozzle_temperature_c, wait=True, progress=lambda c, t: reports.append(c))
     ctx.event("heated", target_c=task.nozzle_temperature_c, reports=len(reports))
-    if task.map.survey:
-        _survey(ctx, job, z_cam + polylines[0][0, 2])
 
-    layer_z = polylines[0][0, 2]
+
+def _press_crossings(
+    ctx: RunContext, job: PrintJob, p: np.ndarray, q: np.ndarray, seg: np.ndarray, yaw: float, li: int
+) -> np.ndarray:
+    """At each planned crossing of the move p -> q (along ``seg``) with an earlier line: move (extruding) to
+    the crossing as the map sees it, and press there. Returns where the nozzle is: p, or the last crossing."""
+    task = job.task
+    for _dist, c, other in _crossings_on(job, p, q):
+        u = seg[:2] / np.linalg.norm(seg[:2])
+        cross = Crossing((float(c[0]), float(c[1])), other, (float(u[0]), float(u[1])))
+        seen, in_view = find_crossing(job.dmap, c, seg)
+        cross.in_view = in_view
+        if seen is not None:
+            cross.observed = (float(seen[0]), float(seen[1]))
+        at = seen if seen is not None else c
+        # move (extruding) to the crossing as seen, press, go on
+        stop = np.array([at[0], at[1], p[2] + (q[2] - p[2]) * 0.5])
+        if np.dot(stop[:2] - p[:2], seg[:2]) > 0 and np.dot(q[:2] - stop[:2], seg[:2]) > 0:
+            _move(ctx, job, stop, yaw, True, li)
+            p = stop
+        if task.press_depth_mm > 0:
+            down = _tcp(job.T_base_bed, p - [0.0, 0.0, task.press_depth_mm], yaw)
+            ctx.approach(down)
+            ctx.approach(_tcp(job.T_base_bed, p, yaw))
+            cross.pressed_at = (float(p[0]), float(p[1]))
+        job.crossings.append(cross)
+    return p
+
+
+def _print_move(
+    ctx: RunContext, job: PrintJob, p: np.ndarray, q: np.ndarray, seg: np.ndarray, yaw: float, li: int
+) -> None:
+    """One move p -> q of line ``li`` (along ``seg``): press at its crossings, print it, fuse the newest image
+    into the map, check the alignment (after a correction, go on from where q really is)."""
+    task = job.task
+    grid = job.dmap.grid
+    p = _press_crossings(ctx, job, p, q, seg, yaw, li)
+    _move(ctx, job, q, yaw, True, li)
+    job.printed.append((p.copy(), q.copy(), li, job.moves))
+    job.planned = np.maximum(job.planned, rasterise(grid, [(p, q)], task.bead_width_mm))
+    # the prediction step of the Bayes filter: material was just laid here, so what the map knew
+    # of these cells (free, seen before the nozzle came) no longer holds; they start again at 0.5
+    wide = rasterise(grid, [(p, q)], task.bead_width_mm + 2.0) > 0
+    job.dmap.logodds[wide] = np.maximum(job.dmap.logodds[wide], 0.0)
+    _capture_and_fuse(ctx, job)
+    if _check_alignment(ctx, job):
+        # the bed frame moved: lift, go to where this point really is now, and carry on from there
+        lift = np.array([0.0, 0.0, 2.0])
+        ctx.approach(ctx.robot.tcp_pose() @ make_pose(np.eye(3), -lift))
+        ctx.approach(_tcp(job.T_base_bed, q + lift, yaw))
+        ctx.approach(_tcp(job.T_base_bed, q, yaw))
+
+
+def _print_line(ctx: RunContext, job: PrintJob, li: int, line: np.ndarray, yaw: float) -> float:
+    """Print polyline ``li``: travel above its start, approach, print it move by move (each at most
+    ``move_mm``), wait for the extruder, lift. Returns the tool's yaw at its end."""
+    task = job.task
+    first_dir = line[1] - line[0]
+    yaw = _tool_yaw(ctx, first_dir, job.T_base_bed, yaw)
+    above = line[0] + [0.0, 0.0, task.travel_height_mm]
+    ctx.travel(_tcp(job.T_base_bed, above, yaw))
+    ctx.approach(_tcp(job.T_base_bed, line[0], yaw))
+    for k in range(len(line) - 1):
+        a, b = line[k], line[k + 1]
+        seg = b - a
+        length = float(np.linalg.norm(seg[:2]))
+        yaw = _tool_yaw(ctx, seg, job.T_base_bed, yaw)
+        n = max(1, int(np.ceil(length / task.move_mm)))
+        for m in range(n):
+            _print_move(ctx, job, a + seg * (m / n), a + seg * ((m + 1) / n), seg, yaw, li)
+    ctx.extruder.wait_idle()
+    ctx.travel(_tcp(job.T_base_bed, line[-1] + [0.0, 0.0, task.travel_height_mm], yaw))
+    ctx.event("line_printed", line=li, moves=job.moves, extruded_mm=round(job.extruded_mm, 1))
+    return yaw
+
+
+def run(ctx: RunContext) -> Trigger:
+    """Heat, survey, print every line (saving the map at each new layer), and mark the task printed."""
+    task = ctx.task()
+    assert isinstance(task, PrintTask)
+    if ctx.extruder is None:
+        raise RoutineError("a print task needs an extruder, and the cell has none connected")
+    job = _new_job(ctx, task)
+    ctx.print_job = job
+    z_cam = abs(float(ctx.T_tcp_cam()[2, 3]))  # the camera's height above the nozzle tip
+    _heat(ctx, task)
+    if task.map.survey:
+        _survey(ctx, job, z_cam + job.polylines[0][0, 2])
+    layer_z = job.polylines[0][0, 2]
     yaw = float(np.degrees(np.arctan2(ctx.robot.tcp_pose()[1, 0], ctx.robot.tcp_pose()[0, 0])))
-    for li, line in enumerate(polylines):
+    for li, line in enumerate(job.polylines):
         if abs(line[0, 2] - layer_z) > 1e-6:
             if ctx.save_map is not None:
                 ctx.save_map(job.dmap, f"layer_{layer_z:.2f}")
             layer_z = line[0, 2]
-        first_dir = line[1] - line[0]
-        yaw = _tool_yaw(ctx, first_dir, job.T_base_bed, yaw)
-        above = line[0] + [0.0, 0.0, task.travel_height_mm]
-        ctx.travel(_tcp(job.T_base_bed, above, yaw))
-        ctx.approach(_tcp(job.T_base_bed, line[0], yaw))
-        for k in range(len(line) - 1):
-            a, b = line[k], line[k + 1]
-            seg = b - a
-            length = float(np.linalg.norm(seg[:2]))
-            yaw_seg = _tool_yaw(ctx, seg, job.T_base_bed, yaw)
-            n = max(1, int(np.ceil(length / task.move_mm)))
-            for m in range(n):
-                p = a + seg * (m / n)
-                q = a + seg * ((m + 1) / n)
-                yaw = yaw_seg
-                for _dist, c, other in _crossings_on(job, p, q):
-                    u = seg[:2] / np.linalg.norm(seg[:2])
-                    cross = Crossing((float(c[0]), float(c[1])), other, (float(u[0]), float(u[1])))
-                    seen, in_view = find_crossing(job.dmap, c, seg)
-                    cross.in_view = in_view
-                    if seen is not None:
-                        cross.observed = (float(seen[0]), float(seen[1]))
-                    at = seen if seen is not None else c
-                    # move (extruding) to the crossing as seen, press, go on
-                    stop = np.array([at[0], at[1], p[2] + (q[2] - p[2]) * 0.5])
-                    if np.dot(stop[:2] - p[:2], seg[:2]) > 0 and np.dot(q[:2] - stop[:2], seg[:2]) > 0:
-                        _move(ctx, job, stop, yaw, True, li)
-                        p = stop
-                    if task.press_depth_mm > 0:
-                        down = _tcp(job.T_base_bed, p - [0.0, 0.0, task.press_depth_mm], yaw)
-                        ctx.approach(down)
-                        ctx.approach(_tcp(job.T_base_bed, p, yaw))
-                        cross.pressed_at = (float(p[0]), float(p[1]))
-                    job.crossings.append(cross)
-                _move(ctx, job, q, yaw, True, li)
-                job.printed.append((p.copy(), q.copy(), li, job.moves))
-                job.planned = np.maximum(job.planned, rasterise(grid, [(p, q)], task.bead_width_mm))
-                # the prediction step of the Bayes filter: material was just laid here, so what the map knew
-                # of these cells (free, seen before the nozzle came) no longer holds; they start again at 0.5
-                wide = rasterise(grid, [(p, q)], task.bead_width_mm + 2.0) > 0
-                job.dmap.logodds[wide] = np.maximum(job.dmap.logodds[wide], 0.0)
-                _capture_and_fuse(ctx, job)
-                if _check_alignment(ctx, job):
-                    # the bed frame moved: lift, go to where this point really is now, and carry on from there
-                    lift = np.array([0.0, 0.0, 2.0])
-                    ctx.approach(ctx.robot.tcp_pose() @ make_pose(np.eye(3), -lift))
-                    ctx.approach(_tcp(job.T_base_bed, q + lift, yaw))
-                    ctx.approach(_tcp(job.T_base_bed, q, yaw))
-        extruder.wait_idle()
-        ctx.travel(_tcp(job.T_base_bed, line[-1] + [0.0, 0.0, task.travel_height_mm], yaw))
-        ctx.event("line_printed", line=li, moves=job.moves, extruded_mm=round(job.extruded_mm, 1))
-    extruder.wait_idle()
-    job.z_cam = z_cam + polylines[-1][-1, 2]
+        yaw = _print_line(ctx, job, li, line, yaw)
+    ctx.extruder.wait_idle()
+    job.z_cam = z_cam + job.polylines[-1][-1, 2]
     ctx.event("printed", moves=job.moves, extruded_mm=round(job.extruded_mm, 1), path_mm=round(job.path_mm, 1))
-    return "inspect"
+    ctx.progress.printed_tasks.append(ctx.progress.task)
+    return Trigger.PRINTED

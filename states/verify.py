@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from states.context import CLEARANCE_MM, PRESS_MM, RoutineError, RunContext
+from states.triggers import Trigger
 from vision.detect import DetectionParams, detect_materials
 from vision.materials import Material
 from vision.overlay import draw_detections
@@ -60,7 +61,7 @@ def look(
     return found
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     d = ctx.chosen
     assert d is not None
     material = ctx.material(d.material)
@@ -76,7 +77,7 @@ def run(ctx: RunContext) -> str:
             raise RoutineError(f"verification failed {ctx.verify_failures} times in a row: parts move or vanish")
         ctx.chosen = None
         ctx.progress.retries += 1
-        return "pick"
+        return Trigger.VERIFY_FAILED
     ctx.verify_failures = 0
     centre = np.mean([f.center for f in found], axis=0)
     yaw = circular_axis_mean_deg([f.yaw_deg for f in found])
@@ -91,7 +92,7 @@ def run(ctx: RunContext) -> str:
         length=round(float(np.mean([f.length_mm for f in found])), 3),
     )
     grasp(ctx, material, centre, yaw)
-    return "place"
+    return Trigger.GRIPPED
 
 
 def grasp(ctx: RunContext, material: Material, centre: np.ndarray, yaw: float) -> None:

@@ -4,31 +4,47 @@ import numpy as np
 import pytest
 from helpers import events, sim_cell
 
-from states import calibrate, change_tool, home, pick, place, verify
-from states.context import RoutineError
+from states import calibrate, change_tool, guards, home, pick, place, verify
+from states.context import Placement, RoutineError
+from states.triggers import Trigger
 from vision.errors import CalibrationError
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 
 
-def test_home_moves_home_and_decides(tmp_path):
-    ctx, world, _ = sim_cell(tmp_path)
+def test_home_moves_home_and_passes_over_the_finished_tasks(tmp_path):
+    ctx, _world, store = sim_cell(tmp_path)
     ctx.robot.move_linear(pose_from_xyzrpy([1200, 300, 500, 180, 0, 45]), 300)
-    assert home.run(ctx) == "calibrate"  # never calibrated
+    assert home.run(ctx) is Trigger.HOMED
     assert np.allclose(ctx.robot.tcp_pose(), pose_from_xyzrpy(ctx.profile.poses.home))
-    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
-    ctx.progress.calibrated_task = 0
-    assert home.run(ctx) == "pick"
-    ctx.progress.task = 1  # the cladding task needs the other tool
-    assert home.run(ctx) == "change_tool"
-    ctx.progress.task = 2
-    assert home.run(ctx) == "finished"
+    assert ctx.progress.task == 0
+    # both boards of the first task are placed: Home moves on to the cladding task, which needs the other tool
+    for target in (0, 1):
+        ctx.progress.placements.append(Placement(task=0, target=target, material="insulation", planned=[0.0] * 6))
+    assert home.run(ctx) is Trigger.HOMED
+    assert ctx.progress.task == 1 and guards.tool_change_needed(ctx)
+    assert [(e["task"], e["placed"]) for e in events(store) if e["event"] == "task_done"] == [(0, 2)]
+    for target in (0, 1):
+        ctx.progress.placements.append(Placement(task=1, target=target, material="cladding_long", planned=[0.0] * 6))
+    ctx.progress.rows[1].progress_mm = 720.0  # the only row is full
+    assert home.run(ctx) is Trigger.HOMED
+    assert ctx.progress.task == 2 and not guards.tasks_left(ctx)
+    assert [(e["task"], e["placed"]) for e in events(store) if e["event"] == "task_done"] == [(0, 2), (1, 2)]
+
+
+def test_home_lets_go_of_a_part_it_no_longer_holds(tmp_path):
+    ctx, world, store = sim_cell(tmp_path)
+    ctx.progress.holding = "insulation"  # the checkpoint says so, but nothing is on the cups
+    assert world.attached is None
+    assert home.run(ctx) is Trigger.HOMED
+    assert ctx.progress.holding is None and not guards.part_held(ctx)
+    assert [e["material"] for e in events(store) if e["event"] == "part_lost"] == ["insulation"]
 
 
 def test_calibration_finds_the_real_camera_mounting(tmp_path):
     ctx, world, _ = sim_cell(tmp_path)
     nominal_error = pose_difference(ctx.T_flange_cam(), world.T_flange_cam)
     assert nominal_error[0] > 1.0  # the sim's camera is mounted off the nominal pose
-    assert calibrate.run(ctx) == "pick"
+    assert calibrate.run(ctx) is Trigger.CALIBRATED
     dt, dr = pose_difference(ctx.T_flange_cam(), world.T_flange_cam)
     assert dt < 0.3 and dr < 0.05
 
@@ -36,13 +52,13 @@ def test_calibration_finds_the_real_camera_mounting(tmp_path):
 def test_pick_chooses_the_highest_part_then_verify_grips_it(tmp_path):
     ctx, world, store = sim_cell(tmp_path)
     calibrate.run(ctx)
-    assert pick.run(ctx) == "verify"
+    assert pick.run(ctx) is Trigger.CHOSEN
     tops = [
         world.scene.boxes[i].top_center()[2] for i in world.parts() if world.scene.boxes[i].material == "insulation"
     ]
     assert ctx.chosen.material == "insulation"
     assert ctx.chosen.center[2] == pytest.approx(max(tops), abs=1.0)
-    assert verify.run(ctx) == "place"
+    assert verify.run(ctx) is Trigger.GRIPPED
     assert world.attached is not None and ctx.progress.holding == "insulation"
     held = world.scene.boxes[world.attached]
     # the estimate the pick was made on is within a fraction of a millimetre of the truth
@@ -65,14 +81,14 @@ def test_one_failed_grip_is_recovered(tmp_path):
     ctx, world, _ = sim_cell(tmp_path, faults=["no_grip=1@1"])
     calibrate.run(ctx)
     pick.run(ctx)
-    assert verify.run(ctx) == "place" and world.attached is not None
+    assert verify.run(ctx) is Trigger.GRIPPED and world.attached is not None
     assert ctx.progress.retries == 1
 
 
 def test_missed_detections_move_on_then_fail_clearly(tmp_path):
     ctx, _, store = sim_cell(tmp_path, faults=["missed_detection=3@1"])
     calibrate.run(ctx)  # the calibration capture is the first that sees no parts
-    assert pick.run(ctx) == "verify"  # two overview captures saw nothing, the third did
+    assert pick.run(ctx) is Trigger.CHOSEN  # two overview captures saw nothing, the third did
     assert len([e for e in events(store) if e["event"] == "no_match"]) == 2
     ctx2, _, _ = sim_cell(tmp_path / "b", faults=["missed_detection@1"])
     calibrate.run(ctx2)
@@ -86,7 +102,7 @@ def test_place_puts_the_part_on_its_target(tmp_path):
     pick.run(ctx)
     verify.run(ctx)
     i = world.attached
-    assert place.run(ctx) == "inspect"
+    assert place.run(ctx) is Trigger.PLACED
     T = world.scene.boxes[i].T_base_box
     target = pose_from_xyzrpy(ctx.recipe.tasks[0].targets[0])
     assert np.linalg.norm(T[:3, 3] - target[:3, 3]) < 0.5
@@ -108,7 +124,7 @@ def test_tool_change_swaps_tool_and_tcp(tmp_path):
     ctx.progress.task = 1
     ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
     ctx.progress.calibrated_task = 1
-    assert change_tool.run(ctx) == "pick"
+    assert change_tool.run(ctx) is Trigger.TOOL_CHANGED
     assert world.active_tool == "cladding_tool" == ctx.progress.active_tool
     T_tcp_cam_true = invert(world.tool().T_flange_tcp) @ world.T_flange_cam
     assert np.allclose(ctx.T_tcp_cam(), T_tcp_cam_true)
