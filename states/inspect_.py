@@ -17,7 +17,7 @@ from states.triggers import Trigger
 AFTER_TASK = {"pick_place": "placement", "print": "print"}
 
 #: The routine of each kind of inspection.
-INSPECTIONS: dict[str, Callable[[RunContext], Trigger | str]] = {
+INSPECTIONS: dict[str, Callable[[RunContext], Trigger]] = {
     "placement": inspect_placement.run,
     "print": inspect_print.run,
     "fibre": inspect_fibre.run,
@@ -33,5 +33,6 @@ def inspection_kind(ctx: RunContext) -> str:
     return task.inspect if task.kind == "inspect" else AFTER_TASK[task.kind]
 
 
-def run(ctx: RunContext) -> Trigger | str:
+def run(ctx: RunContext) -> Trigger:
+    """Inspect what the current task calls for, by the table of inspection kinds."""
     return INSPECTIONS[inspection_kind(ctx)](ctx)

@@ -69,7 +69,7 @@ class _RunWriter:
         return self.ctx.save_image(f"{self.prefix}_{view:03d}_fibres", rgb)
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     task = ctx.task()
     assert task is not None and task.kind == "inspect" and task.inspect == "fibre"
     i = ctx.progress.task

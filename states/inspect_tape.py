@@ -23,7 +23,7 @@ from vision.trajectory import profile_recording, scan_poses
 LEAD_MM = 10.0  # the scan starts and ends this far beyond the path's ends, so the tape's ends are seen
 
 
-def run(ctx: RunContext) -> str:
+def run(ctx: RunContext) -> Trigger:
     task = ctx.task()
     assert task is not None and task.kind == "inspect" and task.inspect == "tape"
     i = ctx.progress.task
