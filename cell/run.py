@@ -17,6 +17,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from cell.devices import (
     AirExtruder,
     AirRobot,
@@ -33,6 +35,7 @@ from cell.machine import CellMachine
 from cell.runs import RunLock, RunStore, write_json_atomic
 from cell.stopping import StopRequested, StopSignals, stop_signals
 from drivers.errors import DeviceError
+from drivers.lifecycle import Lifecycle
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from drivers.realsense import RecordingWriter
 from drivers.world.build import build_sim
@@ -42,6 +45,7 @@ from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe, load_recipe
 from states.context import Progress, RunContext
 from vision.errors import CellError
+from vision.frame import Frame
 from vision.poses import pose_from_xyzrpy
 
 
@@ -64,24 +68,50 @@ class RunResult:
         return 0 if self.state == "Done" else 1
 
 
-class RecordingCamera:
-    """A camera whose every captured frame is also written to a recording."""
+class RecordingCamera(Lifecycle):
+    """A camera whose every captured frame is also written to a recording.
+
+    ``name``, ``serial``, ``K``, ``width`` and ``height`` are the camera's (as it knows them now: a
+    RealSense's once connected); ``connect()`` / ``close()`` connect and close it (closing the recording
+    first), with the lifecycle of :mod:`drivers.lifecycle`.
+    """
+
+    device_kind = "camera"
 
     def __init__(self, camera: Camera, writer: RecordingWriter) -> None:
         self.camera, self.writer = camera, writer
-        self.serial = camera.serial
-        self.name = getattr(camera, "name", camera.serial)
 
-    def connect(self) -> None:
+    @property
+    def name(self) -> str:
+        return self.camera.name
+
+    @property
+    def serial(self) -> str:
+        return self.camera.serial
+
+    @property
+    def K(self) -> np.ndarray | None:
+        return self.camera.K
+
+    @property
+    def width(self) -> int | None:
+        return self.camera.width
+
+    @property
+    def height(self) -> int | None:
+        return self.camera.height
+
+    def _connect(self) -> None:
         self.camera.connect()
 
-    def close(self) -> None:
+    def _close(self) -> None:
         try:
             self.writer.close()
         finally:
             self.camera.close()
 
-    def capture(self):
+    def capture(self) -> Frame:
+        self._require()
         frame = self.camera.capture()
         self.writer.add(frame)
         return frame
@@ -155,6 +185,7 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
         {"robot": devices.robot, "camera": devices.camera}
         | ({"extruder": devices.extruder} if devices.extruder is not None else {})
         | ({"profiler": devices.profiler} if devices.profiler is not None else {})
+        | ({"pose stream": devices.pose_stream} if devices.pose_stream is not None else {})
     )
     try:
         if devices.air is None:
@@ -170,7 +201,7 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
 
 def close_devices(devices: Devices) -> None:
     """Close every device of a run that will not start (each one tried, whatever the others do)."""
-    for dev in (devices.robot, devices.camera, devices.extruder, devices.profiler):
+    for dev in (devices.robot, devices.camera, devices.extruder, devices.profiler, devices.pose_stream):
         if dev is None:
             continue
         try:
@@ -249,12 +280,12 @@ def _execute(
                 store.event("extruder_not_safe", error=str(exc))
     progress.done = final == "Done"
     checkpoint(final)  # again, with what the final state recorded (the fault's reason)
-    others = [d for d in (devices.extruder, devices.profiler) if d is not None]
+    others = [d for d in (devices.extruder, devices.profiler, devices.pose_stream) if d is not None]
     for dev in (robot, camera, *others):
         try:
             dev.close()
         except CellError as exc:  # a robot that dropped the connection cannot say goodbye
-            store.event("close_failed", device=getattr(dev, "name", "?"), error=str(exc))
+            store.event("close_failed", device=dev.name, error=str(exc))
     run_info = json.loads((store.path / "run.json").read_text())
     wall = run_info.get("wall_seconds", 0.0) + (time.perf_counter() - wall0)
     run_info["wall_seconds"] = wall
@@ -270,7 +301,7 @@ def _execute(
         "wall_seconds": round(wall, 2),
         "run_dir": str(store.path),
         "robot": str(robot.name),
-        "camera": str(getattr(camera, "name", "") or camera.serial),
+        "camera": camera.name,
         "inspect": _inspect_stats(progress),
     }
     if ctx.print_report is not None:
