@@ -19,9 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.runs import RunError
 from drivers.errors import DeviceError
 from drivers.lifecycle import Lifecycle
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
+from drivers.realsense import RecordingWriter
 from drivers.safety import GuardedRobot
 from drivers.sim.camera import SimBedCamera, SimCamera, SimInspectionCamera
 from drivers.sim.extruder import SimExtruder
@@ -32,6 +34,9 @@ from drivers.world.tape import TapeLayup
 from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe
 from recipes.schema import CellProfile
+from states.context import Progress
+from vision.errors import CellError
+from vision.frame import Frame
 from vision.poses import invert, pose_from_xyzrpy
 
 ABB_DEFAULT_PORT = 5000
@@ -338,3 +343,146 @@ def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: fl
         )
         out.pose_stream = SimPoseStream(robot, spec.pose_rate_hz)
     return out
+
+
+# -- the devices of a run ------------------------------------------------------------------------------
+class RecordingCamera(Lifecycle):
+    """A camera whose every captured frame is also written to a recording.
+
+    ``name``, ``serial``, ``K``, ``width`` and ``height`` are the camera's (as it knows them now: a
+    RealSense's once connected); ``connect()`` / ``close()`` connect and close it (closing the recording
+    first), with the lifecycle of :mod:`drivers.lifecycle`.
+    """
+
+    device_kind = "camera"
+
+    def __init__(self, camera: Camera, writer: RecordingWriter) -> None:
+        self.camera, self.writer = camera, writer
+
+    @property
+    def name(self) -> str:
+        return self.camera.name
+
+    @property
+    def serial(self) -> str:
+        return self.camera.serial
+
+    @property
+    def K(self) -> np.ndarray | None:
+        return self.camera.K
+
+    @property
+    def width(self) -> int | None:
+        return self.camera.width
+
+    @property
+    def height(self) -> int | None:
+        return self.camera.height
+
+    def _connect(self) -> None:
+        self.camera.connect()
+
+    def _close(self) -> None:
+        try:
+            self.writer.close()
+        finally:
+            self.camera.close()
+
+    def capture(self) -> Frame:
+        self._require()
+        frame = self.camera.capture()
+        self.writer.add(frame)
+        return frame
+
+
+@dataclass
+class Devices:
+    """The run's devices: the guarded robot, the camera, and in a dry or air run the simulated world."""
+
+    robot: Robot
+    camera: Camera
+    world: SimWorld | None
+    air: AirRobot | None = None
+    extruder: Extruder | None = None
+    profiler: Profiler | None = None
+    pose_stream: PoseStream | None = None
+
+
+def build_devices(
+    loaded: LoadedRecipe,
+    url: RobotURL,
+    world: SimWorld | None,
+    seed: int,
+    speed_scale: float,
+    camera: str | None = None,
+    extruder: str | None = None,
+    time_scale: float = 0.0,
+) -> Devices:
+    """The devices of a run (not connected). With a world: a dry run (``url`` sim) or an air run, with the
+    sim camera; without: a production run with the real robot and the camera ``camera`` (or the profile's)."""
+    prints = any(t.kind == "print" for t in loaded.recipe.tasks)
+    scans = any(t.kind == "inspect" and t.inspect == "tape" for t in loaded.recipe.tasks)
+    if world is None:
+        if scans:
+            raise RunError(
+                "the recipe scans tape, and the cell has no driver for a real laser profiler yet: "
+                "dry-run it with --sim, or inspect a recording with 'cell inspect tape'"
+            )
+        real = guard(make_robot(url), loaded.profile, speed_scale)
+        ext = make_extruder(extruder, loaded.profile) if prints else None
+        return Devices(real, make_camera(camera, loaded.profile), None, extruder=ext)
+    if camera not in (None, "sim"):
+        raise RunError(f"--camera {camera}: with --sim the camera is the simulated one (it renders the sim world)")
+    sim = sim_drivers(world, loaded, seed, time_scale)
+    air = None if url.kind == "sim" else AirRobot(make_robot(url), sim.robot)
+    ext: Extruder | None = sim.extruder
+    if extruder is not None and sim.extruder is not None:
+        ext = AirExtruder(make_extruder(extruder, loaded.profile), sim.extruder)
+    if air is not None and scans:
+        raise RunError("an air run of a tape scan is not supported: the sim profiler follows the sim robot only")
+    robot = guard(air or sim.robot, loaded.profile, speed_scale)
+    return Devices(robot, sim.camera, world, air, ext, sim.profiler, sim.pose_stream)
+
+
+def check_vacuum_inputs(robot: Robot, loaded: LoadedRecipe) -> None:
+    """Read every vacuum sensor the recipe's tools have, so a robot that cannot (an ABB server without the
+    I/O codes, an unconfigured signal) is found before anything moves."""
+    used = {t.tool for t in loaded.recipe.tasks}
+    for tool in loaded.profile.tools:
+        if tool.name in used and tool.kind == "vacuum" and tool.vacuum_input is not None:
+            try:
+                robot.digital_input(tool.vacuum_input)
+            except CellError as exc:
+                raise DeviceError(f"the vacuum sensor of tool {tool.name!r} cannot be read: {exc}") from exc
+
+
+def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) -> None:
+    """Connect every device (reporting all failures at once), declare the tool, and in an air run put the
+    simulated flange where the real one is."""
+    connect_all(
+        {"robot": devices.robot, "camera": devices.camera}
+        | ({"extruder": devices.extruder} if devices.extruder is not None else {})
+        | ({"profiler": devices.profiler} if devices.profiler is not None else {})
+        | ({"pose stream": devices.pose_stream} if devices.pose_stream is not None else {})
+    )
+    try:
+        if devices.air is None:
+            check_vacuum_inputs(devices.robot, loaded)
+        tool = progress.active_tool or loaded.profile.tools[0].name
+        devices.robot.set_tool(tool, pose_from_xyzrpy(loaded.profile.tool(tool).tcp))
+        if devices.air is not None:
+            devices.air.follow()
+    except BaseException:
+        close_devices(devices)
+        raise
+
+
+def close_devices(devices: Devices) -> None:
+    """Close every device of a run that will not start (each one tried, whatever the others do)."""
+    for dev in (devices.robot, devices.camera, devices.extruder, devices.profiler, devices.pose_stream):
+        if dev is None:
+            continue
+        try:
+            dev.close()
+        except CellError:
+            pass

@@ -49,6 +49,10 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+class RunError(CellError):
+    """A run cannot be started or resumed (not a run folder, finished already, no sim for hardware...)."""
+
+
 class RunFolderBusy(CellError):
     """Another process owns the run folder (a run or a resume of it is going on)."""
 

@@ -73,7 +73,8 @@ def _real_robot_args(p: argparse.ArgumentParser) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from cell.devices import parse_robot_url
-    from cell.run import live_line, run_recipe
+    from cell.report import live_line
+    from cell.run import run_recipe
     from recipes.loader import load_recipe
 
     if args.record is not None and not str(args.record).endswith(".db3"):
@@ -103,7 +104,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     from cell.devices import parse_robot_url
-    from cell.run import live_line, resume_run, run_robot
+    from cell.report import live_line
+    from cell.run import resume_run, run_robot
 
     url = parse_robot_url(args.robot) if args.robot else run_robot(args.run_dir)
     if url.kind != "sim":

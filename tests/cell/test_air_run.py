@@ -8,8 +8,7 @@ import pytest
 from helpers import MINI
 
 from cell.cli import main
-from cell.devices import connect_all, parse_robot_url
-from cell.run import check_vacuum_inputs
+from cell.devices import check_vacuum_inputs, connect_all, parse_robot_url
 from drivers.abb import ABBRobot
 from drivers.emulators.rapid_server import RapidServer
 from drivers.errors import DeviceError

@@ -17,8 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from cell.devices import AirExtruder, AirRobot, guard, sim_drivers
-from cell.run import RecordingCamera
+from cell.devices import AirExtruder, AirRobot, RecordingCamera, guard, sim_drivers
 from drivers.abb import ABBRobot
 from drivers.errors import ConnectionLost
 from drivers.marlin import MarlinExtruder
