@@ -12,7 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import _common  # noqa: F401  (one core, as the other benchmarks)
 import numpy as np
@@ -29,6 +30,7 @@ from vision.calibration import (
 )
 from vision.camera import project_from_base
 from vision.errors import CalibrationError
+from vision.frame import Frame
 from vision.poses import invert, make_pose, pose_difference, pose_from_xyzrpy
 
 TRUE_TCP_CAM = [32.0, -61.5, -118.0, 0.4, -0.3, 90.2]
@@ -88,27 +90,40 @@ class Clock:
         return {f"{k}_mean_s": round(float(np.mean(v)), 3) for k, v in self.totals.items()}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=10, help="single-shot views")
-    parser.add_argument("--trials", type=int, default=3, help="multi-pose calibrations")
-    parser.add_argument("--views", type=int, default=12, help="views per multi-pose calibration")
-    args = parser.parse_args(argv)
-    start = time.perf_counter()
-    clock = Clock()
-    renderer = Renderer(SCENE)
+Render = Callable[[np.ndarray, int], Frame]
 
-    def render(T_base_tcp: np.ndarray, seed: int):
-        return clock.run("render", renderer.render, T_base_tcp @ T_TCP_CAM, seed=seed).frame
 
-    # -- corners and single shot ---------------------------------------------------------------
-    corner_err: dict[str, list[float]] = {"sb": [], "classic": []}
-    corner_max: dict[str, list[float]] = {"sb": [], "classic": []}
-    single: dict[str, dict[str, list[float]]] = {
-        m: {"mm": [], "deg": [], "rms_mm": [], "reprojection_px": []} for m in ("pnp", "depth")
-    }
-    failures: list[str] = []
-    for seed in range(args.seeds):
+@dataclass
+class SingleShot:
+    """Per view: corner errors of each detector (px), and each single-shot method's errors."""
+
+    corner_err: dict[str, list[float]] = field(default_factory=lambda: {"sb": [], "classic": []})
+    corner_max: dict[str, list[float]] = field(default_factory=lambda: {"sb": [], "classic": []})
+    methods: dict[str, dict[str, list[float]]] = field(
+        default_factory=lambda: {
+            m: {"mm": [], "deg": [], "rms_mm": [], "reprojection_px": []} for m in ("pnp", "depth")
+        }
+    )
+
+
+@dataclass
+class MultiPose:
+    """Per trial: the chosen method and its errors, and every method's errors."""
+
+    chosen: dict[str, list] = field(
+        default_factory=lambda: {"method": [], "mm": [], "deg": [], "board_mm": [], "board_deg": []}
+    )
+    methods: dict[str, dict[str, list[float]]] = field(
+        default_factory=lambda: {
+            m: {"mm": [], "deg": [], "holdout_rms_mm": [], "holdout_rot_deg": [], "failed": []} for m in ALL_METHODS
+        }
+    )
+
+
+def single_shot_views(seeds: int, render: Render, clock: Clock, failures: list[str]) -> SingleShot:
+    """Corners of both detectors and both single-shot calibrations on ``seeds`` random views."""
+    out = SingleShot()
+    for seed in range(seeds):
         rng = np.random.default_rng(seed)
         T_base_tcp = random_pose(rng)
         frame = render(T_base_tcp, seed)
@@ -120,8 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 failures.append(f"seed {seed} {detector}: {exc}")
                 continue
             err = np.linalg.norm(found - truth, axis=1)
-            corner_err[detector].append(float(err.mean()))
-            corner_max[detector].append(float(err.max()))
+            out.corner_err[detector].append(float(err.mean()))
+            out.corner_max[detector].append(float(err.max()))
         for method in ("pnp", "depth"):
             try:
                 result = clock.run(
@@ -137,18 +152,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ("rms_mm", result.rms_mm),
                 ("reprojection_px", result.reprojection_rms_px),
             ):
-                single[method][key].append(value)
+                out.methods[method][key].append(value)
+    return out
 
-    # -- multi-pose ------------------------------------------------------------------------------
-    chosen: dict[str, list] = {"method": [], "mm": [], "deg": [], "board_mm": [], "board_deg": []}
-    per_method: dict[str, dict[str, list[float]]] = {
-        m: {"mm": [], "deg": [], "holdout_rms_mm": [], "holdout_rot_deg": [], "failed": []} for m in ALL_METHODS
-    }
-    for trial in range(args.trials):
+
+def multi_pose_trials(
+    trials: int, views_per_trial: int, render: Render, clock: Clock, failures: list[str]
+) -> MultiPose:
+    """``trials`` hand-eye calibrations of ``views_per_trial`` random tilted views each."""
+    out = MultiPose()
+    for trial in range(trials):
         rng = np.random.default_rng(1000 + trial)
         views = []
-        for k in range(args.views):
-            T_base_tcp = random_pose(rng, min_tilt=10.0, tilt_dir=360.0 * k / args.views)
+        for k in range(views_per_trial):
+            T_base_tcp = random_pose(rng, min_tilt=10.0, tilt_dir=360.0 * k / views_per_trial)
             views.append((T_base_tcp, render(T_base_tcp, 1000 * (trial + 1) + k)))
         try:
             result = clock.run("hand_eye", calibrate_hand_eye, views, BOARD)
@@ -164,10 +181,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             ("board_mm", b_mm),
             ("board_deg", b_deg),
         ):
-            chosen[key].append(value)
+            out.chosen[key].append(value)
         for name, r in result.residuals.items():
             if not r.ok or r.T_tcp_cam is None:
-                per_method[name]["failed"].append(1.0)
+                out.methods[name]["failed"].append(1.0)
                 continue
             e_mm, e_deg = pose_difference(T_TCP_CAM, r.T_tcp_cam)
             for key, value in (
@@ -176,51 +193,87 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ("holdout_rms_mm", r.holdout_rms_mm),
                 ("holdout_rot_deg", r.holdout_rot_deg),
             ):
-                per_method[name][key].append(value)
+                out.methods[name][key].append(value)
+    return out
 
-    out = {
-        "benchmark": "calibration",
-        "setup": {
-            "camera": "sim D435 colour 1280x720, fx = fy = 909 px, DepthNoise() defaults, supersample 4",
-            "true_T_tcp_cam_xyzrpy": TRUE_TCP_CAM,
-            "board": {"pattern": list(BOARD.pattern), "square_mm": BOARD.square_mm, "T_base_board_xyzrpy": BOARD_POSE},
-            "camera_to_board_mm": list(DISTANCE_MM),
-            "tilt_deg": [0.0, MAX_TILT_DEG],
-            "seeds": args.seeds,
-            "trials": args.trials,
-            "views_per_trial": args.views,
-        },
-        "corners_px": {
-            d: {"mean_of_view_means": stats(corner_err[d])["mean"], "max": stats(corner_max[d])["max"]}
-            for d in corner_err
-        },
-        "single_shot": {
+
+def setup(args: argparse.Namespace) -> dict:
+    return {
+        "camera": "sim D435 colour 1280x720, fx = fy = 909 px, DepthNoise() defaults, supersample 4",
+        "true_T_tcp_cam_xyzrpy": TRUE_TCP_CAM,
+        "board": {"pattern": list(BOARD.pattern), "square_mm": BOARD.square_mm, "T_base_board_xyzrpy": BOARD_POSE},
+        "camera_to_board_mm": list(DISTANCE_MM),
+        "tilt_deg": [0.0, MAX_TILT_DEG],
+        "seeds": args.seeds,
+        "trials": args.trials,
+        "views_per_trial": args.views,
+    }
+
+
+def single_shot_summary(single: SingleShot) -> tuple[dict, dict]:
+    """The ``corners_px`` and ``single_shot`` sections."""
+    corners = {
+        d: {"mean_of_view_means": stats(single.corner_err[d])["mean"], "max": stats(single.corner_max[d])["max"]}
+        for d in single.corner_err
+    }
+    methods = {
+        m: {
+            "error_mm": stats(v["mm"]),
+            "error_deg": stats(v["deg"]),
+            "rms_mm": stats(v["rms_mm"]),
+            "reprojection_px": stats(v["reprojection_px"]),
+            "n": len(v["mm"]),
+        }
+        for m, v in single.methods.items()
+    }
+    return corners, methods
+
+
+def multi_pose_summary(multi: MultiPose) -> dict:
+    """The ``multi_pose`` section."""
+    chosen = multi.chosen
+    return {
+        "chosen_methods": chosen["method"],
+        "error_mm": stats(chosen["mm"]),
+        "error_deg": stats(chosen["deg"]),
+        "board_error_mm": stats(chosen["board_mm"]),
+        "board_error_deg": stats(chosen["board_deg"]),
+        "methods": {
             m: {
                 "error_mm": stats(v["mm"]),
                 "error_deg": stats(v["deg"]),
-                "rms_mm": stats(v["rms_mm"]),
-                "reprojection_px": stats(v["reprojection_px"]),
-                "n": len(v["mm"]),
+                "holdout_rms_mm": stats(v["holdout_rms_mm"]),
+                "holdout_rot_deg": stats(v["holdout_rot_deg"]),
+                "failed_trials": len(v["failed"]),
             }
-            for m, v in single.items()
+            for m, v in multi.methods.items()
         },
-        "multi_pose": {
-            "chosen_methods": chosen["method"],
-            "error_mm": stats(chosen["mm"]),
-            "error_deg": stats(chosen["deg"]),
-            "board_error_mm": stats(chosen["board_mm"]),
-            "board_error_deg": stats(chosen["board_deg"]),
-            "methods": {
-                m: {
-                    "error_mm": stats(v["mm"]),
-                    "error_deg": stats(v["deg"]),
-                    "holdout_rms_mm": stats(v["holdout_rms_mm"]),
-                    "holdout_rot_deg": stats(v["holdout_rot_deg"]),
-                    "failed_trials": len(v["failed"]),
-                }
-                for m, v in per_method.items()
-            },
-        },
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10, help="single-shot views")
+    parser.add_argument("--trials", type=int, default=3, help="multi-pose calibrations")
+    parser.add_argument("--views", type=int, default=12, help="views per multi-pose calibration")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    clock = Clock()
+    renderer = Renderer(SCENE)
+
+    def render(T_base_tcp: np.ndarray, seed: int) -> Frame:
+        return clock.run("render", renderer.render, T_base_tcp @ T_TCP_CAM, seed=seed).frame
+
+    failures: list[str] = []
+    single = single_shot_views(args.seeds, render, clock, failures)
+    multi = multi_pose_trials(args.trials, args.views, render, clock, failures)
+    corners, single_shot = single_shot_summary(single)
+    out = {
+        "benchmark": "calibration",
+        "setup": setup(args),
+        "corners_px": corners,
+        "single_shot": single_shot,
+        "multi_pose": multi_pose_summary(multi),
         "failures": failures,
         "time_s": {"total": round(time.perf_counter() - start, 1), **clock.summary()},
     }

@@ -47,6 +47,7 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,6 +222,9 @@ class ABBRobot:
     move_timeout_factor, move_timeout_margin_s
         A move's timeout is its nominal duration times the factor plus the margin. At a pendant speed
         override below 100 % the robot is slower: raise the factor.
+    clock, sleep
+        What the reply deadlines are measured on (monotonic seconds) and what waits between connection
+        attempts; for tests. A deadline bounds the socket waits: each receive waits at most the time left.
     """
 
     def __init__(
@@ -239,6 +243,8 @@ class ABBRobot:
         move_timeout_margin_s: float = 10.0,
         arrival_tolerance_mm: float = 0.5,
         arrival_tolerance_deg: float = 0.5,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.host, self.port = host, int(port)
         self.name = name or f"abb://{host}:{port}"
@@ -252,6 +258,7 @@ class ABBRobot:
         self.move_timeout_margin_s = move_timeout_margin_s
         self.arrival_tolerance_mm = arrival_tolerance_mm
         self.arrival_tolerance_deg = arrival_tolerance_deg
+        self._clock, self._sleep = clock, sleep
         self.has_digital_io = False
         self.info: list[str] = []
         self.tool_name: str | None = None
@@ -277,7 +284,7 @@ class ABBRobot:
                 sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
             except OSError as exc:
                 last = exc
-                time.sleep(0.2 * (attempt + 1))  # the server re-listens after a session; back off
+                self._sleep(0.2 * (attempt + 1))  # the server re-listens after a session; back off
                 continue
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._sock = sock
@@ -287,7 +294,7 @@ class ABBRobot:
             except ConnectionLost as exc:  # reset right after connecting: the old listener's backlog
                 last = exc
                 self._drop()
-                time.sleep(0.2 * (attempt + 1))
+                self._sleep(0.2 * (attempt + 1))
         else:
             raise ConnectionLost(
                 f"cannot reach the RAPID server at {self.host}:{self.port} ({last}); is the SERVER task running "
@@ -340,10 +347,10 @@ class ABBRobot:
         assert self._sock is not None
         request = format_request(0, [])
         self._sock.sendall(request)
-        deadline = time.monotonic() + self.first_reply_timeout_s
+        deadline = self._clock() + self.first_reply_timeout_s
         buf = ""
         while not buf.endswith("0 1 ") or (len(buf) > 4 and buf[-5] != " "):
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self._clock()
             if remaining <= 0:
                 self._drop()
                 raise DriverTimeout(
@@ -367,7 +374,7 @@ class ABBRobot:
         """Whether input 0 can be read (``96 0 #``): the upstream server refuses code 96.
 
         Informational: the project's server also refuses an index it has no signal for, so the cell
-        checks the very inputs a recipe needs (:func:`cell.run.start_devices`).
+        checks the very inputs a recipe needs (:func:`cell.devices.start_devices`).
         """
         reply = self._request(96, ["0"], check_ok=False)
         return reply.ok
@@ -407,10 +414,10 @@ class ABBRobot:
                 self._drop()
                 raise ConnectionLost(f"connection dropped sending {request!r} ({exc})", self.name) from exc
             self.log.append(request)
-            deadline = time.monotonic() + timeout_s
+            deadline = self._clock() + timeout_s
             raw = b""
             while True:
-                remaining = deadline - time.monotonic()
+                remaining = deadline - self._clock()
                 if remaining <= 0:
                     self._drop()
                     if code in _MOTION_CODES:

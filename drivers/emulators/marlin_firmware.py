@@ -89,7 +89,6 @@ import math
 import os
 import re
 import select
-import signal
 import sys
 import threading
 import time
@@ -97,6 +96,8 @@ import tty
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+
+from drivers.emulators.harness import serve
 
 __all__ = [
     "BUSY_LINE",
@@ -329,25 +330,21 @@ class MarlinEmulator:
         advanced_ok: bool = False,
         rx_buffer_bytes: int | None = 128,
     ) -> None:
-        checks = {
-            "time_scale": (time_scale, 0.0),
-            "heat_rate_c_s": (heat_rate_c_s, EPS),
-            "cool_time_constant_s": (cool_time_constant_s, EPS),
-            "max_extrude_mm": (max_extrude_mm, EPS),
-            "min_extrude_temp_c": (min_extrude_temp_c, 0.0),
-            "busy_interval_s": (busy_interval_s, 0.0),
-            "residency_s": (residency_s, 0.0),
-            "boot_s": (boot_s, 0.0),
-        }
-        for name, (value, low) in checks.items():
-            if not math.isfinite(value) or value < low:
-                raise ValueError(f"{name} must be a finite number >= {low:g}, got {value!r}")
-        if not math.isfinite(ambient_c) or not -40.0 <= ambient_c <= 60.0:
-            raise ValueError(f"ambient_c must lie in [-40, 60] degC, got {ambient_c!r}")
-        if baud <= 0:
-            raise ValueError(f"baud must be positive, got {baud!r}")
-        if rx_buffer_bytes is not None and rx_buffer_bytes < MAX_CMD_SIZE:
-            raise ValueError(f"rx_buffer_bytes must be None or >= {MAX_CMD_SIZE}, got {rx_buffer_bytes!r}")
+        _check_settings(
+            {
+                "time_scale": (time_scale, 0.0),
+                "heat_rate_c_s": (heat_rate_c_s, EPS),
+                "cool_time_constant_s": (cool_time_constant_s, EPS),
+                "max_extrude_mm": (max_extrude_mm, EPS),
+                "min_extrude_temp_c": (min_extrude_temp_c, 0.0),
+                "busy_interval_s": (busy_interval_s, 0.0),
+                "residency_s": (residency_s, 0.0),
+                "boot_s": (boot_s, 0.0),
+            },
+            ambient_c=ambient_c,
+            baud=baud,
+            rx_buffer_bytes=rx_buffer_bytes,
+        )
         self.time_scale = float(time_scale)
         self.ambient_c = float(ambient_c)
         self.heat_rate_c_s = float(heat_rate_c_s)
@@ -364,7 +361,17 @@ class MarlinEmulator:
         self.ignore_repeats = ignore_repeats
         self.advanced_ok = advanced_ok
         self.rx_buffer_bytes = rx_buffer_bytes
+        self._init_records()
+        self._init_thread()
+        self._init_world()
+        # the board: powered at start() for banner=False, at the first open of the port otherwise
+        self._powered = not banner
+        self._booting = False
+        self._reset_request: str | None = None
+        self._defaults()
 
+    def _init_records(self) -> None:
+        """What tests read: the wire's records and the board's readings."""
         self.device: str = ""
         self.received: list[str] = []
         self.executed: list[str] = []
@@ -376,6 +383,8 @@ class MarlinEmulator:
         self.hotend_c = self.ambient_c
         self.heater_pwm = 0
 
+    def _init_thread(self) -> None:
+        """The pty, the wake-up pipe and the firmware thread (made by :meth:`start`), the actions queued for it."""
         self._master: int | None = None
         self._wake_r: int | None = None
         self._wake_w: int | None = None
@@ -386,7 +395,8 @@ class MarlinEmulator:
         self._actions: deque[tuple[str, dict, threading.Event | None]] = deque()
         self.error: BaseException | None = None  # what crashed the emulator thread, if anything
 
-        # the world
+    def _init_world(self) -> None:
+        """The model clock, the physical nozzle and the faults that survive resets."""
         self._model_t = 0.0  # model seconds (plus wall time / time_scale when time_scale > 0)
         self._wall0 = time.monotonic()
         self._last_update = 0.0
@@ -398,12 +408,6 @@ class MarlinEmulator:
         self._corrupt_left = 0
         self._lose_left = 0
         self._busy_faults: deque[float] = deque()
-
-        # the board: powered at start() for banner=False, at the first open of the port otherwise
-        self._powered = not banner
-        self._booting = False
-        self._reset_request: str | None = None
-        self._defaults()
 
     # -- lifecycle -----------------------------------------------------------------------------------------------------
     def start(self) -> MarlinEmulator:
@@ -1436,6 +1440,21 @@ class MarlinEmulator:
             self._quickstop()
 
 
+def _check_settings(
+    numbers: dict[str, tuple[float, float]], *, ambient_c: float, baud: int, rx_buffer_bytes: int | None
+) -> None:
+    """Refuse settings the model cannot run with: ``numbers`` maps a name to (its value, the lowest allowed)."""
+    for name, (value, low) in numbers.items():
+        if not math.isfinite(value) or value < low:
+            raise ValueError(f"{name} must be a finite number >= {low:g}, got {value!r}")
+    if not math.isfinite(ambient_c) or not -40.0 <= ambient_c <= 60.0:
+        raise ValueError(f"ambient_c must lie in [-40, 60] degC, got {ambient_c!r}")
+    if baud <= 0:
+        raise ValueError(f"baud must be positive, got {baud!r}")
+    if rx_buffer_bytes is not None and rx_buffer_bytes < MAX_CMD_SIZE:
+        raise ValueError(f"rx_buffer_bytes must be None or >= {MAX_CMD_SIZE}, got {rx_buffer_bytes!r}")
+
+
 def _corrupt(line: bytearray) -> int:
     """Alter one byte of ``line`` in place (the one before the ``*``, or the last); returns its index."""
     star = line.rfind(b"*")
@@ -1450,50 +1469,50 @@ def _corrupt(line: bytearray) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m drivers.emulators.marlin_firmware``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
-    parser = argparse.ArgumentParser(
+    return serve(
+        argv,
         prog="python -m drivers.emulators.marlin_firmware",
         description="Emulator of the extruder board's Marlin firmware on a pseudo-terminal.",
+        verbose_help="log every line received and sent to stderr",
+        add_arguments=_add_arguments,
+        start=_start,
+        describe=lambda served, args: f"device {served.emulator.device}",
     )
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-scale", type=float, default=1.0, help="wall seconds per firmware second (0 = instant)")
     parser.add_argument("--no-banner", action="store_true", help="a board that does not reset when the port opens")
     parser.add_argument("--emergency-parser", action="store_true", help="build with EMERGENCY_PARSER")
     parser.add_argument("--link", help="also make this symlink to the pty (removed on exit)")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log every line received and sent to stderr")
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(message)s",
-    )
-    try:
-        emulator = MarlinEmulator(
-            time_scale=args.time_scale, banner=not args.no_banner, emergency_parser=args.emergency_parser
-        ).start()
-    except (OSError, ValueError) as exc:
-        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ValueError) else 1
-    stop_requested: list[int] = []
 
-    def request_stop(signum: int, frame: object) -> None:
-        stop_requested.append(signum)
 
-    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        if args.link:
+@dataclass
+class _Served:
+    """The started emulator and the symlink made to its pty (``--link``), both undone by :meth:`stop`."""
+
+    emulator: MarlinEmulator
+    link: str | None
+
+    def stop(self) -> None:
+        self.emulator.stop()
+        link, device = self.link, self.emulator.device
+        if link and os.path.islink(link) and os.readlink(link) == device:
+            os.unlink(link)
+
+
+def _start(args: argparse.Namespace) -> _Served:
+    emulator = MarlinEmulator(
+        time_scale=args.time_scale, banner=not args.no_banner, emergency_parser=args.emergency_parser
+    ).start()
+    served = _Served(emulator, args.link)
+    if args.link:
+        try:
             os.symlink(emulator.device, args.link)
-        print(f"device {emulator.device}", flush=True)
-        while not stop_requested:
-            time.sleep(0.05)
-    except OSError as exc:
-        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        emulator.stop()
-        if args.link and os.path.islink(args.link) and os.readlink(args.link) == emulator.device:
-            os.unlink(args.link)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
+        except OSError:
+            served.stop()
+            raise
+    return served
 
 
 if __name__ == "__main__":

@@ -71,7 +71,6 @@ import logging
 import math
 import re
 import select
-import signal
 import socket
 import sys
 import threading
@@ -82,6 +81,8 @@ from decimal import ROUND_HALF_UP, Context, Decimal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from drivers.emulators.harness import serve
 
 __all__ = [
     "FAULTS",
@@ -361,25 +362,52 @@ class _BadMessage(Exception):
 
 
 class _Waiter:
-    """Interruptible waits for one task thread: ``poke()`` wakes it, ``check`` decides what to raise."""
+    """Interruptible waits for one task thread: ``poke()`` wakes it, ``check`` decides what to raise.
 
-    def __init__(self, check: Callable[[], None]) -> None:
+    Deadlines are on ``clock``. After a poke the thread looks at the clock again; :meth:`looked` lets
+    another thread wait until it has and is waiting again, having done whatever fell due (for a test
+    that moves an injected clock).
+    """
+
+    def __init__(self, check: Callable[[], None], clock: Callable[[], float]) -> None:
         self._r, self._w = socket.socketpair()
         self._r.setblocking(False)
         self._check = check
+        self._clock = clock
+        self._looks = threading.Condition()
+        self._pokes = 0  # pokes sent
+        self._seen = 0  # pokes sent before the thread last looked at the clock and waited again
 
-    def poke(self) -> None:
+    def poke(self) -> int:
+        """Wake the thread; returns the number of this poke (for :meth:`looked`)."""
+        with self._looks:
+            self._pokes += 1
+            number = self._pokes
         try:
             self._w.send(b"!")
         except OSError:
             pass
+        return number
+
+    def looked(self, poke: int, timeout: float) -> bool:
+        """Wait until the thread has looked at the clock after poke number ``poke`` and blocks again."""
+        with self._looks:
+            return self._looks.wait_for(lambda: self._seen >= poke, timeout)
 
     def wait(self, sock: socket.socket | None, timeout: float | None) -> bool:
         """Wait until ``sock`` is readable (True) or ``timeout`` passes (False); raise when interrupted."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        return self._wait_until(sock, None if timeout is None else self._clock() + timeout)
+
+    def _wait_until(self, sock: socket.socket | None, deadline: float | None) -> bool:
         while True:
+            with self._looks:
+                pokes = self._pokes
             self._check()
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            remaining = None if deadline is None else max(0.0, deadline - self._clock())
+            if remaining != 0.0:  # it will block: what the pokes so far asked for is done
+                with self._looks:
+                    self._seen = max(self._seen, pokes)
+                    self._looks.notify_all()
             ready, _, _ = select.select([self._r] if sock is None else [sock, self._r], [], [], remaining)
             if self._r in ready:
                 try:
@@ -390,7 +418,7 @@ class _Waiter:
                 continue
             if ready:
                 return True
-            if deadline is not None and time.monotonic() >= deadline:
+            if deadline is not None and self._clock() >= deadline:
                 return False
 
     def sleep(self, seconds: float) -> None:
@@ -398,6 +426,10 @@ class _Waiter:
             self.wait(None, seconds)
         else:
             self._check()
+
+    def sleep_until(self, t: float) -> None:
+        """Wait until the clock reads ``t`` (at once if it is past)."""
+        self._wait_until(None, t)
 
     def close(self) -> None:
         self._r.close()
@@ -436,6 +468,10 @@ def _send(sock: socket.socket, payload: bytes) -> None:
         _log.debug("send failed: %s", exc)
 
 
+# the parameter counts an instruction accepts, and the command that runs it (its reply data, None for no reply)
+_Instruction = tuple[tuple[int, ...], Callable[[tuple[float, ...]], "str | None"]]
+
+
 # -- the emulator ----------------------------------------------------------------------------------------------------
 
 
@@ -447,11 +483,18 @@ class RapidServer:
     (0 = instantaneous). ``start_flange`` is the flange pose in the base frame at start-up
     (``x y z q1 q2 q3 q4``, mm, w-first). ``robot_info`` is what code 98 reports.
 
+    ``clock`` is the controller's clock (monotonic seconds, ``time.monotonic`` by default): every wait of
+    the tasks (moves, the accept delay, the gap of a split reply, the logger's period) and the logger's
+    time stamps run on it. A test can give a clock that stands still until it moves it; after moving
+    it, :meth:`wake` has the tasks look at it again. :attr:`replies` holds every payload sent on the
+    motion port (a split reply is two) and :meth:`unread_bytes` what the client sent that is not read yet.
+
     The state attributes (:attr:`tool`, :attr:`wobj`, :attr:`speed`, :attr:`zone`, :attr:`outputs`,
-    :attr:`inputs`, :attr:`buffer`, :attr:`requests`, :attr:`moves`, :attr:`program_running`) are
-    written under a lock by the server thread and can be read by tests at any time.
-    :attr:`listen_count` and :attr:`accept_count` count (re)opened listening sockets and accepted clients
-    of the motion port (:attr:`logger_listen_count` for the logger), so a test can wait for a re-listen.
+    :attr:`inputs`, :attr:`buffer`, :attr:`requests`, :attr:`replies`, :attr:`moves`,
+    :attr:`program_running`) are written under a lock by the server thread and can be read by tests at
+    any time; :meth:`wait_until` waits for a condition on them. :attr:`listen_count` and
+    :attr:`accept_count` count (re)opened listening sockets and accepted clients of the motion port
+    (:attr:`logger_listen_count` for the logger), so a test can wait for a re-listen.
     The logger also waits ``accept_delay_s`` after its accept; keep ``logger_wait_s`` above 0 (at 0 it
     sends as fast as the socket takes, and drops a client that stops reading for 2 s).
     """
@@ -470,6 +513,7 @@ class RapidServer:
         inputs_follow_outputs: bool = True,
         start_flange: Sequence[float] = HOME_FLANGE,
         robot_info: str = ROBOT_INFO,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if time_scale < 0 or accept_delay_s < 0 or logger_wait_s < 0:
             raise ValueError("time_scale, accept_delay_s and logger_wait_s must be >= 0")
@@ -485,8 +529,15 @@ class RapidServer:
         self.reach_mm = float(reach_mm)
         self.inputs_follow_outputs = inputs_follow_outputs
         self.robot_info = robot_info
-
+        self._clock = clock
         self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)  # notified when the state tests read changes
+        self._init_state(start_flange)
+        self._commands = self._command_table(io_codes)
+        self._init_tasks()
+
+    def _init_state(self, start_flange: Sequence[float]) -> None:
+        """The robot at ``start_flange``, the I/O, the records tests read, and the program's defaults."""
         flange = _pose(start_flange)
         self._rest: tuple[np.ndarray, np.ndarray] = (flange, joints_from_flange(flange))
         self._segments: list[_Segment] = []
@@ -495,6 +546,7 @@ class RapidServer:
         self._forced_inputs: set[int] = set()
         self.buffer: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
         self.requests: list[bytes] = []
+        self.replies: list[bytes] = []
         self.moves: list[tuple] = []
         self.listen_count = 0
         self.accept_count = 0
@@ -502,7 +554,9 @@ class RapidServer:
         self._faults: list[list] = []  # [fault, code, remaining, to skip first]
         self._reset_program()
 
-        self._commands: dict[int, tuple[tuple[int, ...], Callable[[tuple[float, ...]], str | None]]] = {
+    def _command_table(self, io_codes: bool) -> dict[int, _Instruction]:
+        """Instruction code -> (the parameter counts it accepts, the command)."""
+        commands: dict[int, _Instruction] = {
             0: ((0,), lambda p: ""),
             1: ((7,), self._cmd_set_cartesian),
             2: ((6,), self._cmd_set_joints),
@@ -524,14 +578,17 @@ class RapidServer:
             99: ((0,), lambda p: None),
         }
         if io_codes:
-            self._commands[96] = ((0, 1), self._cmd_read_input)
-            self._commands[97] = ((1, 2), self._cmd_set_output)
+            commands[96] = ((0, 1), self._cmd_read_input)
+            commands[97] = ((1, 2), self._cmd_set_output)
+        return commands
 
+    def _init_tasks(self) -> None:
+        """The SERVER and LOGGER tasks' waits, sockets and threads (nothing runs before :meth:`start`)."""
         self._stopping = False
         self._restart_pending = False
         self._restart_done = threading.Event()
-        self._waiter = _Waiter(self._check_motion_task)
-        self._log_waiter = _Waiter(self._check_logger_task)
+        self._waiter = _Waiter(self._check_motion_task, self._clock)
+        self._log_waiter = _Waiter(self._check_logger_task, self._clock)
         self._listener: socket.socket | None = None
         self._client: socket.socket | None = None
         self._log_listener: socket.socket | None = None
@@ -556,7 +613,7 @@ class RapidServer:
         except OSError:
             self.stop()
             raise
-        self._logger_t0 = time.monotonic()
+        self._logger_t0 = self._clock()
         self._logger_date = time.strftime("%Y-%m-%d")
         self._logger_time = time.strftime("%H:%M:%S")
         self._threads = [threading.Thread(target=self._motion_task, name=f"rapid-server:{self.port}", daemon=True)]
@@ -652,6 +709,46 @@ class RapidServer:
             self.inputs[int(index)] = bool(value)
             self._forced_inputs.add(int(index))
 
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+        """Wait until ``predicate()`` holds (True) or ``timeout_s`` passes (False).
+
+        It is checked now and again whenever the state tests read changes: a request received, a reply
+        sent, a move planned, a client accepted or dropped, a listening socket reopened, the program
+        stopped or restarted. (Not as the robot moves: a pose changes with the clock, not with events.)
+        """
+        with self._changed:
+            return self._changed.wait_for(predicate, timeout_s)
+
+    def wake(self, timeout_s: float = 10.0) -> bool:
+        """After moving an injected clock: wake the tasks and return once each has looked at the clock
+        again, done what fell due (a reply at the end of a move, a logger message) and waits again
+        (True), or after ``timeout_s`` (False). A task that is not running is skipped.
+        """
+        pokes = []
+        for thread, waiter in zip(self._threads, (self._waiter, self._log_waiter), strict=False):
+            if thread.is_alive():
+                pokes.append((thread, waiter, waiter.poke()))
+        return all(waiter.looked(poke, timeout_s) or not thread.is_alive() for thread, waiter, poke in pokes)
+
+    def unread_bytes(self) -> int:
+        """How many bytes the motion port's client has sent that the SERVER task has not read yet."""
+        import fcntl
+        import termios
+
+        with self._lock:
+            client = self._client
+            if client is None:
+                return 0
+            try:
+                return int.from_bytes(fcntl.ioctl(client.fileno(), termios.FIONREAD, b"\0\0\0\0"), sys.byteorder)
+            except OSError:
+                return 0
+
+    def _notify(self) -> None:
+        """Wake :meth:`wait_until`."""
+        with self._changed:
+            self._changed.notify_all()
+
     # -- program state -----------------------------------------------------------------------------------------------
     def _reset_program(self) -> None:
         """The routine that initialises the defaults (note section 2.5), plus the parser globals."""
@@ -711,6 +808,7 @@ class RapidServer:
                         self._restart_pending = False
                         self._freeze()
                         self._reset_program()
+                        self._notify()
                     _log.info("program restarted (PP to main): defaults restored")
                     self._end_session()
                     self._restart_done.set()
@@ -732,10 +830,11 @@ class RapidServer:
         with self._lock:
             self._client = client
             self.accept_count += 1
+            self._notify()
         _log.info("client %s connected", peer)
         if self._take_connect_fault():
             _log.debug("fault stale_on_connect: %r", STALE_REPLY)
-            _send(client, STALE_REPLY)
+            self._reply(client, STALE_REPLY)
         self._waiter.sleep(self.accept_delay_s)
         while True:
             if not self.program_running:
@@ -752,6 +851,13 @@ class RapidServer:
                 break
         self._end_session()
 
+    def _reply(self, client: socket.socket, payload: bytes) -> None:
+        """Send on the motion port, and record it in :attr:`replies`."""
+        _send(client, payload)
+        with self._lock:
+            self.replies.append(bytes(payload))
+            self._notify()
+
     def _end_session(self) -> None:
         """Close the client and the listening socket, then listen again on the same port."""
         with self._lock:
@@ -761,12 +867,14 @@ class RapidServer:
         self._listener = _listen(self.host, self.port)
         with self._lock:
             self.listen_count += 1
+            self._notify()
 
     def _handle(self, client: socket.socket, data: bytes) -> bool:
         """Serve one receive. False ends the session (close, listen again)."""
         with self._lock:
             self.requests.append(bytes(data))
             parsed = parse_request(data.decode("latin-1"), self._code, self._slots)
+            self._notify()
         fault = self._take_fault(parsed.code)
         code_text = num_to_str(parsed.code, 0)
         _log.debug("<- %r (code %s, %d params)%s", data, code_text, parsed.count, f" fault {fault}" if fault else "")
@@ -795,21 +903,21 @@ class RapidServer:
             if fault == "drop_after":
                 return False
             if fault == "partial":
-                _send(client, payload[: max(1, len(payload) // 2)])
+                self._reply(client, payload[: max(1, len(payload) // 2)])
             elif fault == "split":
                 half = max(1, len(payload) // 2)
-                _send(client, payload[:half])
+                self._reply(client, payload[:half])
                 self._waiter.sleep(SPLIT_GAP_S)
-                _send(client, payload[half:])
+                self._reply(client, payload[half:])
             else:
-                _send(client, payload)
+                self._reply(client, payload)
             return True
         if fault == "garbage":
-            _send(client, GARBAGE)
+            self._reply(client, GARBAGE)
         elif fault == "bad":
-            _send(client, f"{code_text} 0 ".encode())
+            self._reply(client, f"{code_text} 0 ".encode())
         elif fault == "wrong_code":
-            _send(client, f"{num_to_str(parsed.code + 1, 0)} 1 ".encode())
+            self._reply(client, f"{num_to_str(parsed.code + 1, 0)} 1 ".encode())
         elif fault == "drop":
             return False
         elif fault == "stop_program":
@@ -835,6 +943,7 @@ class RapidServer:
         with self._lock:
             self.program_running = False
             self._freeze()
+            self._notify()
         _log.warning("motion error, the SERVER task stops: %s", reason)
 
     # -- commands ----------------------------------------------------------------------------------------------------
@@ -906,6 +1015,7 @@ class RapidServer:
         with self._lock:
             self._external_axes = tuple(p)
             self.moves.append((34, tuple(p), speed))
+            self._notify()
         return ""
 
     def _cmd_circle_point(self, p: tuple[float, ...]) -> str:
@@ -938,7 +1048,7 @@ class RapidServer:
     # -- motion ------------------------------------------------------------------------------------------------------
     def _state_now(self) -> tuple[np.ndarray, np.ndarray]:
         """(flange, joints) now; retires finished segments. Call with the lock held."""
-        now = time.monotonic()
+        now = self._clock()
         while self._segments and self._segments[0].t1 <= now:
             self._rest = self._segments.pop(0).end
         if self._segments and self._segments[0].t0 <= now:
@@ -953,7 +1063,7 @@ class RapidServer:
     def _plan_start(self) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
         """When and where the next move starts: at the end of what is planned, or now."""
         with self._lock:
-            now = time.monotonic()
+            now = self._clock()
             state = self._state_now()
             if self._segments:
                 return self._segments[-1].t1, self._segments[-1].end
@@ -1063,8 +1173,9 @@ class RapidServer:
             self._segments.append(segment)
             self.moves.append((code, tuple(target), tuple(speed)))
             fine = self.zone[0]
+            self._notify()
         due = segment.t1 if fine else segment.t1 - FLYBY_LEAD_S * self.time_scale
-        self._waiter.sleep(due - time.monotonic())
+        self._waiter.sleep_until(due)
 
     # -- the LOGGER task ---------------------------------------------------------------------------------------------
     def _logger_task(self) -> None:
@@ -1095,11 +1206,12 @@ class RapidServer:
                 self._log_listener = _listen(self.host, self.logger_port or 0)
                 with self._lock:
                     self.logger_listen_count += 1
+                    self._notify()
         except _Stop:
             pass
 
     def _logger_message(self, kind: int) -> str:
-        head = f"# {kind} {self._logger_date} {self._logger_time} {num_to_str(time.monotonic() - self._logger_t0, 2)}"
+        head = f"# {kind} {self._logger_date} {self._logger_time} {num_to_str(self._clock() - self._logger_t0, 2)}"
         if kind == 0:
             pose = self.tcp_pose()
             fields = [num_to_str(v, 1) for v in pose[:3]] + [num_to_str(v, 3) for v in pose[3:]]
@@ -1113,9 +1225,18 @@ class RapidServer:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m drivers.emulators.rapid_server``: serve until SIGINT or SIGTERM; 0 on a clean stop."""
-    parser = argparse.ArgumentParser(
-        prog="python -m drivers.emulators.rapid_server", description="Emulator of the open_abb RAPID socket server."
+    return serve(
+        argv,
+        prog="python -m drivers.emulators.rapid_server",
+        description="Emulator of the open_abb RAPID socket server.",
+        verbose_help="log every request and reply to stderr",
+        add_arguments=_add_arguments,
+        start=_start,
+        describe=_describe,
     )
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=5000, help="motion port, 0 = a free port (default 5000)")
     logger_group = parser.add_mutually_exclusive_group()
@@ -1124,42 +1245,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--upstream", action="store_true", help="upstream SERVER.mod: no I/O codes 96/97")
     parser.add_argument("--time-scale", type=float, default=1.0, help="multiply move durations (0 = instant)")
     parser.add_argument("--accept-delay", type=float, default=0.5, help="seconds between accept and first receive")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log every request and reply to stderr")
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(message)s",
-    )
-    try:
-        server = RapidServer(
-            args.host,
-            args.port,
-            None if args.no_logger else args.logger_port,
-            io_codes=not args.upstream,
-            accept_delay_s=args.accept_delay,
-            time_scale=args.time_scale,
-        ).start()
-    except (OSError, ValueError) as exc:
-        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ValueError) else 1
 
-    stop_requested = []
 
-    def request_stop(signum: int, frame: object) -> None:
-        stop_requested.append(signum)
+def _start(args: argparse.Namespace) -> RapidServer:
+    return RapidServer(
+        args.host,
+        args.port,
+        None if args.no_logger else args.logger_port,
+        io_codes=not args.upstream,
+        accept_delay_s=args.accept_delay,
+        time_scale=args.time_scale,
+    ).start()
 
-    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+def _describe(server: RapidServer, args: argparse.Namespace) -> str:
     logger_text = "no logger" if server.logger_port is None else f"logger {args.host}:{server.logger_port}"
-    print(f"listening on {args.host}:{server.port} ({logger_text})", flush=True)
-    try:
-        while not stop_requested:
-            time.sleep(0.1)
-    finally:
-        server.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
+    return f"listening on {args.host}:{server.port} ({logger_text})"
 
 
 if __name__ == "__main__":

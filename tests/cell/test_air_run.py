@@ -55,6 +55,7 @@ def test_bad_robot_urls_say_what_is_expected(url):
         parse_robot_url(url)
 
 
+@pytest.mark.slow
 def test_an_air_run_moves_the_robot_through_the_recipe_while_the_world_and_vacuum_stay_simulated(
     server, tmp_path, capsys
 ):
@@ -73,6 +74,7 @@ def test_an_air_run_moves_the_robot_through_the_recipe_while_the_world_and_vacuu
     assert info["robot"] == _url(server) and info["sim"] is True
 
 
+@pytest.mark.slow
 def test_speed_scale_slows_the_real_robot(server, tmp_path, capsys):
     argv = ["run", MINI, "--sim", "--robot", _url(server), "--yes", "--json", "--runs", str(tmp_path)]
     assert main([*argv, "--speed-scale", "0.25"]) == 0
@@ -89,6 +91,7 @@ def test_a_real_robot_does_not_move_without_confirmation(server, tmp_path, capsy
     assert server.requests == [] and not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_a_disconnect_mid_run_ends_in_fault_and_resume_finishes_with_nothing_placed_twice(server, tmp_path, capsys):
     server.inject("drop", code=1, after=30)  # the connection drops at the 31st linear move
     argv = ["run", MINI, "--sim", "--robot", _url(server), "--yes", "--json", "--runs", str(tmp_path), "--seed", "3"]

@@ -66,6 +66,7 @@ def test_cell_inspect_tape_reads_the_runs_recording_offline(tape_run, tmp_path, 
     assert main(["inspect", "tape", str(tmp_path / "none.npz")]) == 2
 
 
+@pytest.mark.slow
 def test_a_scan_interrupted_by_a_disconnect_is_redone_on_resume(tmp_path):
     r = run_recipe(TAPE, sim=True, seed=0, faults=["robot_disconnect@4"], runs_root=tmp_path, frames="none")
     assert r.state == "Fault" and "ConnectionLost" in r.summary["faults"][0]
@@ -80,6 +81,7 @@ def test_a_tape_scan_needs_the_sim_profiler_until_a_real_one_has_a_driver(tmp_pa
         run_recipe(TAPE, sim=False, robot_url="abb://127.0.0.1:1", runs_root=tmp_path)
 
 
+@pytest.mark.slow
 def test_a_preform_under_a_fixed_camera_is_read_against_the_known_field(preform_run):
     s = preform_run.summary
     assert s["state"] == "Done", s["faults"]
@@ -102,6 +104,7 @@ def test_a_preform_under_a_fixed_camera_is_read_against_the_known_field(preform_
     assert (run / report["files"]["overlay_0"]).is_file()
 
 
+@pytest.mark.slow
 def test_cell_inspect_fibre_reads_the_runs_frame_offline(preform_run, tmp_path, capsys):
     run = Path(preform_run.summary["run_dir"])
     frames = sorted((run / "frames").glob("fibre0_000*.npz"))
@@ -123,6 +126,7 @@ def test_cell_inspect_fibre_reads_the_runs_frame_offline(preform_run, tmp_path, 
     assert err.startswith("NoValidDepth: ") and "no_depth.npz: the frame has no valid depth" in err
 
 
+@pytest.mark.slow
 def test_the_example_preform_dome_is_read_from_four_views_against_the_known_field(tmp_path):
     r = run_recipe("recipes/preform_inspection.yaml", sim=True, seed=0, runs_root=tmp_path, frames="none")
     assert r.state == "Done", r.summary["faults"]

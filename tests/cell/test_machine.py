@@ -62,6 +62,7 @@ def test_the_table_is_checked_when_the_machine_is_built(tmp_path):
         CellMachine(ctx, transitions=no_print, routines={k: v for k, v in ROUTINES.items() if k != "Verify"})
 
 
+@pytest.mark.slow
 def test_a_run_is_routed_by_the_guards(tmp_path):
     ctx, _world, store = sim_cell(tmp_path, faults=["robot_disconnect@30"])
     assert CellMachine(ctx, store.transition).run() == "Fault"

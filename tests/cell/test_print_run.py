@@ -10,6 +10,8 @@ from cell.run import run_recipe
 
 MINI_PRINT = "tests/data/mini_print.yaml"
 
+pytestmark = pytest.mark.slow  # every test here is, or reads, a whole dry run
+
 
 def _events(run_dir) -> list[dict]:
     return [json.loads(line) for line in (Path(run_dir) / "events.jsonl").read_text().splitlines()]

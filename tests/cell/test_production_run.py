@@ -5,6 +5,7 @@ calibration, having moved the robot there, with the checkpoint written and nothi
 import json
 from pathlib import Path
 
+import pytest
 from helpers import MINI
 
 from cell.cli import main
@@ -15,6 +16,7 @@ from drivers.world.scene import load_scene
 from vision.poses import pose_from_xyzrpy
 
 
+@pytest.mark.slow
 def test_a_production_run_uses_the_real_drivers_and_faults_cleanly(tmp_path, capsys):
     scene = load_scene("drivers/world/scenes/demo_pickup.yaml")
     frame = Renderer(scene).render(pose_from_xyzrpy([300, 300, 1000, 180, 0, 0]), seed=1).frame

@@ -16,6 +16,7 @@ def run_cli(capsys, *argv) -> tuple[int, dict]:
     return rc, json.loads(out[-1])
 
 
+@pytest.mark.slow
 def test_the_spandrel_panel_dry_run_places_every_part(tmp_path, capsys):
     rc, s = run_cli(capsys, "run", SPANDREL, "--sim", "--seed", "5", "--json", "--runs", str(tmp_path))
     assert rc == 0 and s["state"] == "Done"
@@ -41,6 +42,7 @@ def test_the_spandrel_panel_dry_run_places_every_part(tmp_path, capsys):
     assert len(list((run / "overlays").glob("*.png"))) >= s["placed"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["missed_detection@2", "no_grip@3", "drop_part@3", "robot_disconnect@30"])
 def test_each_fault_ends_in_fault_safely_and_resume_completes(tmp_path, capsys, fault):
     rc, s = run_cli(capsys, "run", MINI, "--sim", "--seed", "4", "--json", "--fault", fault, "--runs", str(tmp_path))

@@ -1,9 +1,16 @@
-"""The ABB driver against the project's emulator of the RAPID server, over a loopback socket."""
+"""The ABB driver against the project's emulator of the RAPID server, over a loopback socket.
 
+No test measures wall time: where time matters (a move's duration, a reply timeout) the driver and the
+server run on a :class:`FakeClock` the test moves, and the test waits for what the server records.
+"""
+
+import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
+from fake_clock import FakeClock
 
 from drivers.abb import ABBLogger, ABBRobot, format_request, parse_reply, pose_from_wire, pose_to_wire
 from drivers.emulators.rapid_server import RapidServer
@@ -28,6 +35,39 @@ def _robot(server, **kw) -> ABBRobot:
 
 def _sent(server) -> list[str]:
     return [b.decode() for b in server.requests]
+
+
+class Call:
+    """``fn()`` running in a thread of its own: :attr:`done` once it has returned or raised."""
+
+    def __init__(self, fn: Callable[[], object]) -> None:
+        self.done = threading.Event()
+        self.result: object = None
+        self.error: BaseException | None = None
+        self._fn = fn
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self) -> None:
+        try:
+            self.result = self._fn()
+        except BaseException as exc:
+            self.error = exc
+        finally:
+            self.done.set()
+
+    def wait(self) -> "Call":
+        assert self.done.wait(timeout=10.0), "the call never returned"
+        return self
+
+
+def _eventually(predicate: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    """For what signals nothing (the logger reader's latest message): look until it holds, or give up."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 # -- the wire format -------------------------------------------------------------------------------
@@ -111,15 +151,27 @@ def test_a_linear_move_arrives_in_the_tool_frame_and_the_pose_reads_back(server)
     r.close()
 
 
-def test_a_move_takes_as_long_as_its_length_at_its_speed(server):
-    server.time_scale = 1.0
-    r = _robot(server)
-    T = r.tcp_pose()
-    T[0, 3] += 60.0
-    t0 = time.perf_counter()
-    r.move_linear(T, 200.0)
-    assert 0.28 < time.perf_counter() - t0 < 1.0
-    r.close()
+def test_a_move_takes_as_long_as_its_length_at_its_speed_and_the_driver_waits_for_it():
+    clock = FakeClock()  # the controller's and the driver's
+    with RapidServer(accept_delay_s=0.0, time_scale=1.0, logger_port=None, clock=clock) as server:
+        clock.on_advance.append(lambda: server.wake() or pytest.fail("the server did not look at its clock"))
+        r = _robot(server, clock=clock)
+        T = r.tcp_pose()
+        x0 = T[0, 3]
+        T[0, 3] += 60.0
+        move = Call(lambda: r.move_linear(T, 200.0))  # 60 mm at 200 mm/s: 0.3 s
+        assert server.wait_until(lambda: len(server.moves) == 1)  # the server took the move at t = 0
+        replies = len(server.replies)
+        clock.advance(0.15)
+        assert server.tcp_pose()[0] == pytest.approx(x0 + 30.0, abs=0.01)  # halfway at half the time
+        clock.advance(0.149)  # the server has looked at the time, 1 ms short of the end:
+        assert len(server.replies) == replies  # no reply yet...
+        assert not move.done.is_set()  # ...and the driver is still waiting for it
+        clock.advance(0.002)
+        assert move.wait().error is None
+        assert server.replies[replies] == b"1 1 "
+        assert pose_difference(r.tcp_pose(), T)[0] < 0.02
+        r.close()
 
 
 def test_the_move_buffer_flies_through_every_pose_to_the_last(server):
@@ -172,14 +224,12 @@ def test_close_ends_the_session_and_the_server_takes_the_next_client(server):
     r = _robot(server)
     listens = server.listen_count
     r.close()
-    deadline = time.monotonic() + 2.0
-    while server.listen_count == listens and time.monotonic() < deadline:
-        time.sleep(0.01)
+    assert server.wait_until(lambda: server.listen_count > listens)
     assert server.requests[-1] == b"99 #" and server.listen_count == listens + 1
     with pytest.raises(ConnectionLost, match="after close"):
         r.connect()
     r2 = _robot(server)
-    assert r2.ping() < 0.5
+    assert r2.ping() >= 0.0 and server.accept_count == 2
     r2.close()
 
 
@@ -196,12 +246,12 @@ def test_the_logger_stream_gives_the_pose_while_it_is_there(server):
     r.set_tool("gripper", GRIPPER)
     target = pose_from_xyzrpy([1000, -100, 650, 180, 0, 0])
     r.move_linear(target, 300.0)
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
+
+    def arrived() -> bool:
         got = r.streamed_pose()
-        if got is not None and pose_difference(got[0], target)[0] < 0.2:
-            break
-        time.sleep(0.02)
+        return got is not None and pose_difference(got[0], target)[0] < 0.2
+
+    assert _eventually(arrived)
     got = r.streamed_pose()
     assert got is not None
     assert pose_difference(got[0], target)[0] < 0.2  # the logger prints 0.1 mm
@@ -225,12 +275,12 @@ def test_the_logger_reader_splits_on_hash_and_waits_for_whole_messages():
 
 
 # -- failures ----------------------------------------------------------------------------------------
-def test_nothing_listening_is_connection_lost_naming_the_address():
-    r = ABBRobot("127.0.0.1", 1, connect_attempts=1, connect_timeout_s=0.5)
-    t0 = time.perf_counter()
+def test_nothing_listening_is_connection_lost_naming_the_address_after_backing_off():
+    clock = FakeClock()
+    r = ABBRobot("127.0.0.1", 1, connect_attempts=3, connect_timeout_s=0.5, clock=clock, sleep=clock.sleep)
     with pytest.raises(ConnectionLost, match=r"127.0.0.1:1"):
         r.connect()
-    assert time.perf_counter() - t0 < 2.0
+    assert clock.slept == pytest.approx([0.2, 0.4, 0.6])  # three refused attempts, a longer pause after each
 
 
 def test_garbage_is_a_protocol_error_with_request_and_reply_and_the_session_ends(server):
@@ -246,32 +296,59 @@ def test_garbage_is_a_protocol_error_with_request_and_reply_and_the_session_ends
     r.close()
 
 
-def test_a_partial_reply_is_a_protocol_error_after_the_timeout(server):
-    r = _robot(server)
+def test_a_partial_reply_is_a_protocol_error_once_the_reply_timeout_has_passed(server):
+    clock = FakeClock()
+    r = _robot(server, clock=clock, reply_timeout_s=0.2)
     server.inject("partial", code=3)
-    t0 = time.perf_counter()
-    with pytest.raises(ProtocolError, match="incomplete reply") as err:
+    assert server.wait_until(lambda: len(server.replies) == len(server.requests))  # every reply so far recorded
+    replies = len(server.replies)
+    pose = Call(r.tcp_pose)
+    assert server.wait_until(lambda: len(server.replies) > replies)  # half the reply is on the wire
+    half = server.replies[-1].decode()
+    assert half.startswith("3 1") and len(half) < 40
+    # three more looks at its clock: at least the last one came after the driver had the half reply
+    assert clock.wait_reads(clock.reads + 3)
+    assert not pose.done.is_set()  # its clock short of the deadline, it waits for the rest
+    clock.advance(0.2)
+    error = pose.wait().error
+    assert isinstance(error, ProtocolError) and "incomplete reply after 0.2 s" in str(error)
+    assert error.reply == half
+    with pytest.raises(ConnectionLost, match="connect first"):  # and the session is over
         r.tcp_pose()
-    assert 0.4 < time.perf_counter() - t0 < 1.5
-    assert err.value.reply and err.value.reply.startswith("3 1")
     r.close()
 
 
-def test_a_reply_split_across_segments_is_reassembled(server):
-    r = _robot(server)
-    before = r.tcp_pose()
-    server.inject("split", code=3)
-    assert pose_difference(r.tcp_pose(), before)[0] < 0.01
-    r.close()
+def test_a_reply_split_across_segments_is_reassembled():
+    server_clock, clock = FakeClock(), FakeClock()
+    with RapidServer(accept_delay_s=0.0, time_scale=0.0, logger_port=None, clock=server_clock) as server:
+        server_clock.on_advance.append(lambda: server.wake() or pytest.fail("the server did not look at its clock"))
+        r = _robot(server, clock=clock)
+        before = r.tcp_pose()
+        server.inject("split", code=3)
+        assert server.wait_until(lambda: len(server.replies) == len(server.requests))  # every reply so far recorded
+        replies = len(server.replies)
+        pose = Call(r.tcp_pose)
+        assert server.wait_until(lambda: len(server.replies) > replies)  # the first half is on the wire
+        assert clock.wait_reads(clock.reads + 3)  # the driver has the first half, and waits
+        assert not pose.done.is_set()
+        server_clock.advance(0.05)  # the server's gap between the two halves
+        assert pose.wait().error is None
+        assert pose_difference(pose.result, before)[0] < 0.01
+        r.close()
 
 
 def test_silence_is_a_timeout_never_a_hang(server):
-    r = _robot(server)
+    clock = FakeClock()
+    r = _robot(server, clock=clock, reply_timeout_s=0.2)
     server.inject("silence", code=0)
-    t0 = time.perf_counter()
-    with pytest.raises(DriverTimeout, match="no reply"):
-        r.ping()
-    assert time.perf_counter() - t0 < 1.5
+    received = len(server.requests)
+    ping = Call(r.ping)
+    assert server.wait_until(lambda: len(server.requests) > received)  # the ping arrived; no reply will come
+    assert clock.wait_reads(clock.reads + 1)  # the driver has set its deadline
+    assert not ping.done.is_set()
+    clock.advance(0.2)
+    error = ping.wait().error
+    assert isinstance(error, DriverTimeout) and "no reply to '00 #' within 0.2 s" in str(error)
     r.close()
 
 
@@ -313,13 +390,19 @@ def test_a_wrong_echoed_code_is_a_protocol_error(server):
 
 
 def test_a_stopped_program_times_the_move_out_and_no_move_is_resent(server):
-    r = _robot(server, move_timeout_factor=1.0)
+    clock = FakeClock()
+    r = _robot(server, clock=clock, move_timeout_factor=0.1, move_timeout_margin_s=0.05)
     far = r.tcp_pose()
     far[:3, 3] = [2400, 0, 1000]  # out of reach: the SERVER task stops
-    t0 = time.perf_counter()
-    with pytest.raises(DriverTimeout, match="no reply"):
-        r.move_linear(far, 1000.0)  # 1400 mm at 1000 mm/s: the timeout is 1.4 s + 0.5 s
-    assert time.perf_counter() - t0 < 2.5
+    move = Call(lambda: r.move_linear(far, 1000.0))  # 1400 mm at 1000 mm/s: the timeout is 1.4 s * 0.1 + 0.05 s
+    assert server.wait_until(lambda: not server.program_running)
+    assert clock.wait_reads(clock.reads + 1)  # the driver has set the move's deadline
+    clock.advance(0.185)
+    assert clock.wait_reads(clock.reads + 1)  # and looked at its clock since: 5 ms short, it waits on
+    assert not move.done.is_set()
+    clock.advance(0.01)
+    error = move.wait().error
+    assert isinstance(error, DriverTimeout) and "within 0.2 s" in str(error) and "01 " in str(error)
     assert server.program_running is False
     n = sum(1 for b in server.requests if b.startswith(b"01 "))
     assert n == 1

@@ -18,7 +18,6 @@ import pytest
 from drivers.emulators.marlin_firmware import BUSY_LINE, MarlinEmulator, checksum, numbered
 from drivers.errors import ConnectionLost, DeviceHalted, DeviceReset, DriverError, DriverTimeout, ProtocolError
 from drivers.marlin import MarlinExtruder, parse_temperatures, split_feed
-from drivers.protocols import Extruder
 
 HELLO = "N0 M110 N0*125"
 FAST_BOARD = {"time_scale": 0.0, "residency_s": 0.0, "boot_s": 0.05}
@@ -73,7 +72,6 @@ def last_sent(ext: MarlinExtruder, command: str) -> str:
 
 def test_connect_waits_for_the_banner_then_numbers_and_checksums_every_line(rig):
     emu, ext = rig(banner=True)
-    assert isinstance(ext, Extruder)
     assert ext.banner_seen and emu.boots == 1
     assert emu.received == [HELLO, numbered(1, "M115"), numbered(2, "M83"), numbered(3, "M105")]
     assert emu.executed == ["M110 N0", "M115", "M83", "M105"]

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
-import time
 
 import numpy as np
 import pytest
@@ -47,7 +45,10 @@ def _edges(depth_mm: np.ndarray, px: int = 3) -> np.ndarray:
 
 def test_a_recording_plays_every_frame_aligned_to_colour_with_the_colour_intrinsics(recording):
     cam = _camera(recording)
+    assert cam.K is None and cam.width is None and cam.height is None  # read from the device by connect()
     cam.connect()
+    assert np.allclose(cam.K, recording.K_color)
+    assert (cam.width, cam.height) == (recording.camera.width, recording.camera.height)
     frames = list(cam.frames())
     cam.close()
     numbers = [f.frame_number for f in frames]
@@ -122,6 +123,23 @@ def test_a_frame_with_no_depth_is_refused(tmp_path):
 
 
 # -- live cameras (a software device in a context) ------------------------------------------------------
+class _FedCamera(RealSenseCamera):
+    """The driver as it is, but each of its waits for a frame (the warm-up's and every capture's) is preceded
+    by one frame pushed to the software device while :attr:`feed` is set: push, then wait, in lock-step, as the
+    software device wants it (``makers.rs_recording.LiveDevice``), with no clock involved."""
+
+    def __init__(self, live, z16: np.ndarray, color: np.ndarray, **kw) -> None:
+        super().__init__(context=live.ctx, **kw)
+        self.feed = True
+        self.pushed: list[int] = []
+        self._live, self._z16, self._color = live, z16, color
+
+    def _wait(self):
+        if self.feed:
+            self.pushed.append(self._live.push(self._z16, self._color))
+        return super()._wait()
+
+
 def test_a_live_camera_streams_after_its_warm_up_and_times_out_without_frames():
     cam_spec = SynthCamera(width=848, height=480)
     live = make_context_device(cam_spec)
@@ -129,27 +147,17 @@ def test_a_live_camera_streams_after_its_warm_up_and_times_out_without_frames():
 
     truth = render_truth(analytic_scene("boxes"), overview_pose(), cam_spec)
     z16 = to_z16(truth.depth_mm_in_depth)
-    stop = threading.Event()
-
-    def pusher():
-        while not stop.is_set():
-            live.push(z16, truth.color)
-            time.sleep(1 / 30)
-
-    cam = RealSenseCamera(
-        context=live.ctx, settings=StreamSettings(width=848, height=480, warmup_frames=5, timeout_ms=400)
-    )
-    t = threading.Thread(target=pusher, daemon=True)
-    t.start()
-    try:
-        cam.connect()  # the only camera attached
-        assert cam.serial == cam_spec.serial
-        f = cam.capture()
-        assert f.frame_number > 5  # the warm-up frames were dropped
-        assert np.array_equal(f.color, truth.color)
-    finally:
-        stop.set()
-        t.join()
+    # a generous timeout while frames are fed: it only bounds a hang
+    settings = StreamSettings(width=848, height=480, warmup_frames=5, timeout_ms=10_000)
+    cam = _FedCamera(live, z16, truth.color, settings=settings)
+    cam.connect()  # the only camera attached
+    assert cam.serial == cam_spec.serial
+    assert cam.pushed == [1, 2, 3, 4, 5]  # the warm-up took five frames...
+    f = cam.capture()
+    assert f.frame_number == 6 > settings.warmup_frames  # ...and dropped them: the first captured is the sixth
+    assert np.array_equal(f.color, truth.color)
+    cam.feed = False
+    cam.settings.timeout_ms = 400
     with pytest.raises(DriverTimeout, match="no frame within 400 ms"):
         cam.capture()
     cam.close()
@@ -198,6 +206,7 @@ def test_export_then_detect_finds_the_boxes_of_the_analytic_scene(recording, tmp
     assert {s["stream"] for s in streams} == {"depth", "color"}
 
 
+@pytest.mark.slow
 def test_a_run_can_keep_its_captured_frames_as_a_recording(tmp_path, capsys):
     rec = tmp_path / "run.db3"
     argv = ["run", "tests/data/mini_panel.yaml", "--sim", "--json", "--runs", str(tmp_path), "--frames", "none"]

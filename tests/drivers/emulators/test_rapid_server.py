@@ -1,8 +1,15 @@
-"""The open_abb RAPID server emulator, seen from raw sockets (note ``notes/open_abb.md``)."""
+"""The open_abb RAPID server emulator, seen from raw sockets (note ``notes/open_abb.md``).
+
+No test measures wall time. Where time matters (a move's duration, the accept delay) the server runs on a
+:class:`FakeClock` the test moves; "no reply" is shown by what comes next on the wire (a connection's bytes
+arrive in order, so the reply to the next request, or the end of the connection, comes first only if
+nothing was sent before it); and the test waits for what the server records (:meth:`RapidServer.wait_until`).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import re
 import signal
 import socket
@@ -14,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fake_clock import FakeClock
 
 from drivers.emulators.rapid_server import (
     GARBAGE,
     IDENTITY_FRAME,
+    SPLIT_GAP_S,
     RapidServer,
     flange_from_joints,
     main,
@@ -27,29 +36,24 @@ from drivers.emulators.rapid_server import (
 
 HOST = "127.0.0.1"
 REPO = Path(__file__).resolve().parents[3]
-QUIET_S = 0.12  # how long "no reply" is watched
+WAIT_S = 10.0  # bounds a wait for what must happen (never a measure of anything)
 POSE_REPLY = re.compile(r"3 1 (-?\d+\.\d{2} ){3}(-?\d\.\d{3} ){3}-?\d\.\d{3}")
 JOINTS_REPLY = re.compile(r"4 1 (-?\d+\.\d{2} ){5}-?\d+\.\d{2}")
+INFO_REPLY = re.compile(r"98 1 [^*]+\*[^*]+\*[^*]+")
 FAST = {"accept_delay_s": 0.01, "time_scale": 0.0}
 
 
 # -- helpers ---------------------------------------------------------------------------------------------------------
 
 
-def connect(port: int, timeout: float = 2.0) -> socket.socket:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            sock = socket.create_connection((HOST, port), timeout=timeout)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            return sock
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.01)
+def connect(port: int) -> socket.socket:
+    """A client of a server that listens (after start, or once :func:`reconnect` saw it listen again)."""
+    sock = socket.create_connection((HOST, port), timeout=WAIT_S)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return sock
 
 
-def read(sock: socket.socket, timeout: float = 1.0) -> bytes | None:
+def read(sock: socket.socket, timeout: float = WAIT_S) -> bytes | None:
     """One receive: the bytes, ``b""`` at EOF or reset, None when nothing came within ``timeout``."""
     sock.settimeout(timeout)
     try:
@@ -64,34 +68,58 @@ def send(sock: socket.socket, request: str) -> None:
     sock.sendall(request.encode("latin-1"))  # one request, one sendall
 
 
-def ask(sock: socket.socket, request: str, timeout: float = 1.0) -> str:
+def ask(sock: socket.socket, request: str) -> str:
     send(sock, request)
-    data = read(sock, timeout)
+    data = read(sock)
     assert data, f"no reply to {request!r} ({data!r})"
     return data.decode("latin-1")
 
 
-def quiet(sock: socket.socket, wait: float = QUIET_S) -> bool:
-    """Nothing arrives for ``wait`` seconds and the connection stays open."""
-    return read(sock, wait) is None
+def deliver(server: RapidServer, sock: socket.socket, request: str) -> None:
+    """Send a request and wait until the server has read it (so the next one is a receive of its own)."""
+    received = len(server.requests)
+    send(sock, request)
+    assert server.wait_until(lambda: len(server.requests) > received)
 
 
-def closed(sock: socket.socket, timeout: float = 1.0) -> bool:
-    """The connection ends (EOF or reset) within ``timeout`` without any data."""
-    return read(sock, timeout) == b""
+def nothing_before_the_next_reply(sock: socket.socket) -> bool:
+    """Nothing was sent since the last reply read: the reply to a 98 is the first thing that comes."""
+    return INFO_REPLY.fullmatch(ask(sock, "98 #")) is not None
 
 
-def wait_for(predicate, timeout: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        time.sleep(0.005)
+def closed(sock: socket.socket) -> bool:
+    """The connection ends (EOF or reset) without any data before the end."""
+    return read(sock) == b""
 
 
 def reconnect(server: RapidServer, listens_before: int) -> socket.socket:
     """Connect once the server listens again (avoids landing in the old listener's backlog)."""
-    wait_for(lambda: server.listen_count > listens_before)
+    assert server.wait_until(lambda: server.listen_count > listens_before)
     return connect(server.port)
+
+
+def eventually(predicate, timeout_s: float = WAIT_S) -> bool:
+    """For what the server cannot signal (bytes in flight to it): look until it holds, or give up."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
+def follow(clock: FakeClock, server: RapidServer) -> None:
+    """Each advance of the clock: the server looks at the new time and does what fell due before the test goes on."""
+    clock.on_advance.append(lambda: server.wake() or pytest.fail("the server did not look at its clock"))
+
+
+def start_move(server: RapidServer, sock: socket.socket, request: str) -> int:
+    """Send a move and wait until the server has planned it (from its clock's time then); returns how many
+    payloads the server had sent by then."""
+    moves = len(server.moves)
+    send(sock, request)
+    assert server.wait_until(lambda: len(server.moves) > moves)
+    return len(server.replies)
 
 
 def numbers(reply: str) -> list[float]:
@@ -163,10 +191,10 @@ def test_unparsable_parameters_take_stale_slot_values(server, client):
 
 def test_two_requests_in_one_receive_get_one_reply(server, client):
     assert ask(client, "00 #00 #") == "0 1 "
-    assert quiet(client)
+    assert nothing_before_the_next_reply(client)
     assert ask(client, "00 #03 #") == "0 1 "
-    assert quiet(client)
-    assert server.requests[-1] == b"00 #03 #"
+    assert nothing_before_the_next_reply(client)
+    assert server.requests[-2] == b"00 #03 #"
 
 
 def test_an_eleventh_parameter_drops_the_client_without_reply(server, client, sockets):
@@ -182,15 +210,17 @@ def test_a_126_byte_request_is_read_as_two_and_answered_twice_with_ok_0(server, 
     request = request[:3] + "0" * (126 - len(request)) + request[3:]
     assert len(request) == 126
     send(client, request)
+    assert server.wait_until(lambda: len(server.replies) == 2)
     data = b""
-    deadline = time.monotonic() + 1.0
-    while len(re.findall(rb"\S+ \d ", data)) < 2 and time.monotonic() < deadline:
-        data += read(client, 0.2) or b""
+    while len(re.findall(rb"\S+ \d ", data)) < 2:
+        chunk = read(client)
+        assert chunk
+        data += chunk
     replies = re.findall(r"(\S+) (\d) ", data.decode())
     assert len(replies) == 2
     assert [ok for _, ok in replies] == ["0", "0"]
     assert [len(r) for r in server.requests] == [80, 46]
-    assert quiet(client)
+    assert nothing_before_the_next_reply(client)
 
 
 def test_parser_globals_survive_sessions(server, client, sockets):
@@ -347,23 +377,39 @@ def test_joint_moves_report_the_joints_and_a_consistent_pose(server, client):
 
 
 def test_circular_move_follows_the_circle_through_the_circle_point(sockets):
-    with RapidServer(logger_port=None, accept_delay_s=0.01, time_scale=0.5) as server:
+    clock = FakeClock()
+    with RapidServer(logger_port=None, accept_delay_s=0.0, time_scale=0.5, clock=clock) as server:
+        follow(clock, server)
         client = sockets(server.port)
         ask(client, "08 1000 500 #")
         ask(client, "09 1 0 0 0 #")
         assert ask(client, "35 1100 100 1000 0 0 1 0 #") == "35 1 "  # start is (1000, 0, 1000)
-        send(client, "36 1200 0 1000 0 0 1 0 #")  # half circle about (1100, 0, 1000): ~0.16 s
-        for _ in range(5):
-            time.sleep(0.02)
+        start_move(server, client, "36 1200 0 1000 0 0 1 0 #")  # half circle about (1100, 0, 1000)
+        duration = math.pi * 100.0 / 1000.0 * 0.5  # its length at 1000 mm/s, times 0.5
+        for k in range(1, 5):
+            clock.advance(duration / 5)
             x, y, z = server.tcp_pose()[:3]
-            assert np.hypot(x - 1100, y) == pytest.approx(100.0, abs=0.5) and y > -1e-6 and z == pytest.approx(1000)
+            assert np.hypot(x - 1100, y) == pytest.approx(100.0, abs=0.5) and z == pytest.approx(1000)
+            assert math.degrees(math.atan2(y, 1100 - x)) == pytest.approx(180.0 * k / 5, abs=0.5)  # on its way round
+        clock.advance(duration / 5 + 0.001)
         assert read(client) == b"36 1 "
         assert server.tcp_pose()[:3] == pytest.approx((1200.0, 0.0, 1000.0))
         assert server.moves[-1][0] == 36
 
 
+def _reply_due(server, clock, client, request: str, due_s: float) -> None:
+    """``request`` (a move) is answered when the server's clock has gone ``due_s`` on, not 1 ms before."""
+    replies = start_move(server, client, request)
+    clock.advance(due_s - 0.001)
+    assert len(server.replies) == replies, f"{request!r} answered before {due_s} s"
+    clock.advance(0.002)
+    assert read(client) == b"1 1 "
+
+
 def test_move_duration_follows_speed_and_time_scale(sockets):
-    with RapidServer(logger_port=None, accept_delay_s=0.01, time_scale=0.5) as server:
+    clock = FakeClock()
+    with RapidServer(logger_port=None, accept_delay_s=0.0, time_scale=0.5, clock=clock) as server:
+        follow(clock, server)
         client = sockets(server.port)
         ask(client, "09 1 0 0 0 #")  # fine: the reply comes when the robot is there
         cases = [
@@ -373,49 +419,46 @@ def test_move_duration_follows_speed_and_time_scale(sockets):
         ]
         for speed, move, expected_s in cases:
             ask(client, speed)
-            t0 = time.monotonic()
-            assert ask(client, move) == "1 1 "
-            elapsed = time.monotonic() - t0
-            assert expected_s - 0.01 <= elapsed < expected_s + 0.5
+            _reply_due(server, clock, client, move, expected_s)
         # requests sent during a move pile up and are read as one: only the first is answered
         ask(client, "08 500 500 #")
-        send(client, "01 1200 0 1000 0 0 1 0 #")  # 0.2 s
-        time.sleep(0.03)  # let the server take the move alone
+        start_move(server, client, "01 1200 0 1000 0 0 1 0 #")  # 0.2 s; the server took it alone
         send(client, "03 #")
-        time.sleep(0.03)
         send(client, "04 #")
+        assert eventually(lambda: server.unread_bytes() == 8)  # both wait, unread, while the robot moves
+        clock.advance(0.201)
         data = b""
         while not re.fullmatch(rb"1 1 3 1 (\S+ ){6}\S+", data):
             chunk = read(client)
             assert chunk
             data += chunk
-        assert quiet(client)
         assert server.requests[-1] == b"03 #04 #"
+        assert nothing_before_the_next_reply(client)  # the 04 got no reply of its own
 
 
-def test_time_scale_zero_is_instantaneous(client):
-    ask(client, "08 1 1 #")  # 1 mm/s: a 200 mm move would take 200 s
-    t0 = time.monotonic()
-    assert ask(client, "01 1200 0 1000 0 0 1 0 #") == "1 1 "
-    assert time.monotonic() - t0 < 1.0
+def test_time_scale_zero_is_instantaneous(sockets):
+    clock = FakeClock()  # it never moves
+    with RapidServer(logger_port=None, accept_delay_s=0.0, time_scale=0.0, clock=clock) as server:
+        client = sockets(server.port)
+        ask(client, "08 1 1 #")  # 1 mm/s: a 200 mm move would take 200 s
+        assert ask(client, "01 1200 0 1000 0 0 1 0 #") == "1 1 "  # answered with the clock standing still
+        assert numbers(ask(client, "03 #"))[:3] == [1200.0, 0.0, 1000.0]
 
 
 def test_fly_by_replies_early_and_get_cartesian_is_short_of_the_target(sockets):
-    with RapidServer(logger_port=None, accept_delay_s=0.01, time_scale=2.0) as server:
+    clock = FakeClock()
+    with RapidServer(logger_port=None, accept_delay_s=0.0, time_scale=2.0, clock=clock) as server:
+        follow(clock, server)
         client = sockets(server.port)
         ask(client, "08 100 50 #")
         ask(client, "09 0 1 1 0.1 #")
-        t0 = time.monotonic()
-        assert ask(client, "01 1020 0 1000 0 0 1 0 #") == "1 1 "  # 0.4 s, reply 0.2 s early
-        assert time.monotonic() - t0 >= 0.19
+        _reply_due(server, clock, client, "01 1020 0 1000 0 0 1 0 #", 0.2)  # a 0.4 s move, replied 0.2 s early
         x = numbers(ask(client, "03 #"))[0]
-        assert 1000.0 < x < 1019.5  # still on its way
-        wait_for(lambda: server.tcp_pose()[0] == pytest.approx(1020.0))
+        assert x == pytest.approx(1010.0, abs=0.1)  # still on its way: halfway
+        clock.advance(0.2)
         assert numbers(ask(client, "03 #"))[0] == 1020.0  # then it stops at the target
         ask(client, "09 1 0 0 0 #")
-        t0 = time.monotonic()
-        assert ask(client, "01 1000 0 1000 0 0 1 0 #") == "1 1 "
-        assert time.monotonic() - t0 >= 0.39
+        _reply_due(server, clock, client, "01 1000 0 1000 0 0 1 0 #", 0.4)  # a fine point: at the end
         assert numbers(ask(client, "03 #"))[0] == 1000.0
 
 
@@ -440,15 +483,15 @@ def test_a_motion_error_stops_the_program_until_restart(server, client, setup, r
     flange = server.flange_pose()
     moves = list(server.moves)
     send(client, request_)
-    assert quiet(client)  # no reply, the socket stays open
-    assert server.program_running is False
-    send(client, "00 #")
-    assert quiet(client)  # pings hang
+    assert server.wait_until(lambda: not server.program_running)
+    received = len(server.requests)
+    send(client, "00 #")  # pings hang: not even read
     assert server.moves == moves and server.flange_pose() == flange
     listens = server.listen_count
     server.restart_program()
     assert server.program_running is True
-    assert closed(client)
+    assert closed(client)  # the end, with no byte before it: neither the move nor the ping got a reply
+    assert len(server.requests) == received and server.listen_count == listens + 1  # open until the restart
     assert (server.tool, server.wobj) == (IDENTITY_FRAME, IDENTITY_FRAME)
     assert server.speed == (100.0, 50.0, 0.0, 0.0)
     assert server.zone == pytest.approx((False, 0.3, 0.3, 0.03))
@@ -500,11 +543,17 @@ def test_upstream_server_has_no_io_codes(sockets):
 
 
 def test_the_first_reply_comes_after_the_default_accept_delay(sockets):
-    with RapidServer(logger_port=None, time_scale=0.0) as server:
-        t0 = time.monotonic()
+    clock = FakeClock()
+    with RapidServer(logger_port=None, time_scale=0.0, clock=clock) as server:
         client = sockets(server.port)
-        assert ask(client, "00 #") == "0 1 "
-        assert time.monotonic() - t0 >= 0.49
+        send(client, "00 #")
+        assert server.wait_until(lambda: server.accept_count == 1)
+        assert server.wake()  # it waits from the accept, at t = 0
+        follow(clock, server)
+        clock.advance(0.499)
+        assert server.requests == [] and server.replies == []  # 1 ms short of 0.5 s: not even read
+        clock.advance(0.002)
+        assert read(client) == b"0 1 "
 
 
 def test_a_second_client_connects_but_is_never_served_concurrently(server, sockets):
@@ -512,8 +561,7 @@ def test_a_second_client_connects_but_is_never_served_concurrently(server, socke
     assert ask(first, "00 #") == "0 1 "
     second = sockets(server.port)  # the listening socket stays open: connect succeeds
     send(second, "00 #")
-    assert quiet(second)
-    assert ask(first, "00 #") == "0 1 "
+    assert ask(first, "00 #") == "0 1 "  # the first client is served meanwhile
     listens = server.listen_count
     first.close()
     assert closed(second)  # the old listening socket is closed: the waiting client is reset
@@ -534,9 +582,10 @@ def test_logger_stream_and_the_80_character_drop(sockets):
     with RapidServer(logger_wait_s=0.01, **FAST) as server:
         log = sockets(server.logger_port)
         data = b""
-        deadline = time.monotonic() + 2.0
-        while len(_messages(data)) < 6 and time.monotonic() < deadline:
-            data += read(log) or b""
+        while len(_messages(data)) < 6:
+            chunk = read(log)
+            assert chunk
+            data += chunk
         messages = _messages(data)
         assert len(messages) >= 6 and b"\n" not in data
         assert [m[0] for m in messages[:4]] in (["0", "1", "0", "1"], ["1", "0", "1", "0"])
@@ -556,14 +605,13 @@ def test_logger_stream_and_the_80_character_drop(sockets):
         motion = sockets(server.port)
         listens = server.logger_listen_count
         ask(motion, "07 10000000 10000000 10000000 1 0 0 0 #")  # the Cartesian message grows past 80
-        deadline = time.monotonic() + 2.0
-        while (chunk := read(log)) and time.monotonic() < deadline:
+        while chunk := read(log):  # what was sent before, then the end
             pass
         assert chunk == b""
-        wait_for(lambda: server.logger_listen_count > listens)  # it listens again
+        assert server.wait_until(lambda: server.logger_listen_count > listens)  # it listens again
         listens = server.logger_listen_count
         assert closed(sockets(server.logger_port))  # and drops the next client the same way
-        wait_for(lambda: server.logger_listen_count > listens)
+        assert server.wait_until(lambda: server.logger_listen_count > listens)
         ask(motion, "07 0 0 0 1 0 0 0 #")
         assert read(sockets(server.logger_port)).startswith(b"# 0 ")
 
@@ -586,30 +634,33 @@ def test_fault_partial(server, client):
     server.inject("partial", code=6)
     assert ask(client, "00 #") == "0 1 "  # other codes are not affected
     assert ask(client, SET_TOOL) == "6 "  # the first half of "6 1 "
-    assert quiet(client)
     assert server.tool == TOOL  # executed
-    assert ask(client, "00 #") == "0 1 "
+    assert ask(client, "00 #") == "0 1 "  # the other half never comes: this reply is the next thing
 
 
-def test_fault_split(server, client):
-    server.inject("split", code=3)
-    send(client, "03 #")
-    first = read(client)
-    assert first and not POSE_REPLY.fullmatch(first.decode())
-    rest = read(client)
-    assert rest and POSE_REPLY.fullmatch((first + rest).decode())
+def test_fault_split(sockets):
+    clock = FakeClock()
+    with RapidServer(logger_port=None, accept_delay_s=0.0, time_scale=0.0, clock=clock) as server:
+        follow(clock, server)
+        client = sockets(server.port)
+        server.inject("split", code=3)
+        send(client, "03 #")
+        assert server.wait_until(lambda: len(server.replies) == 1)  # the first half is sent, the rest waits
+        first = read(client)
+        assert first == server.replies[0] and not POSE_REPLY.fullmatch(first.decode())
+        clock.advance(SPLIT_GAP_S)
+        rest = read(client)
+        assert rest and POSE_REPLY.fullmatch((first + rest).decode())
 
 
 def test_fault_silence_counts_and_codes(server, client):
     server.inject("silence", code=3, count=2)
     assert ask(client, "00 #") == "0 1 "
     for _ in range(2):
-        send(client, "03 #")
-        assert quiet(client)
-    assert POSE_REPLY.fullmatch(ask(client, "03 #"))
+        deliver(server, client, "03 #")
+    assert POSE_REPLY.fullmatch(ask(client, "03 #"))  # the first reply since the ping: the two got none
     server.inject("silence")
-    send(client, SET_TOOL)
-    assert quiet(client)
+    deliver(server, client, SET_TOOL)
     assert server.tool == IDENTITY_FRAME
     assert ask(client, "00 #") == "0 1 "
 
@@ -643,12 +694,13 @@ def test_fault_bad_and_wrong_code(server, client):
 def test_fault_stop_program(server, client):
     server.inject("stop_program", code=0)
     send(client, "00 #")
-    assert quiet(client)
-    assert server.program_running is False
+    assert server.wait_until(lambda: not server.program_running)
+    received = len(server.requests)
     send(client, "00 #")
-    assert quiet(client)
     listens = server.listen_count
     server.restart_program()
+    assert closed(client)  # no reply to either ping, and the second was never read
+    assert len(server.requests) == received
     assert ask(reconnect(server, listens), "00 #") == "0 1 "
 
 
@@ -660,7 +712,7 @@ def test_fault_stale_on_connect(server, sockets):
     listens = server.listen_count
     first.close()
     second = reconnect(server, listens)
-    assert quiet(second)
+    assert ask(second, "00 #") == "0 1 "  # no stale reply before it: the fault was for one connection
 
 
 def test_unknown_faults_are_refused(server):
@@ -687,7 +739,7 @@ def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
         reader.start()
-        reader.join(timeout=10.0)
+        reader.join(timeout=WAIT_S)
         assert lines, "the emulator printed nothing"
         match = re.fullmatch(r"listening on 127\.0\.0\.1:(\d+) \(logger 127\.0\.0\.1:(\d+)\)\n", lines[0])
         assert match, lines
@@ -696,9 +748,9 @@ def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
             assert ask(client, "00 #") == "0 1 "
             assert ask(client, "97 1 #") == "97 0 "  # --upstream
         with contextlib.closing(connect(logger_port)) as log:
-            assert read(log, 2.0).startswith(b"# ")
+            assert read(log).startswith(b"# ")
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=5.0) == 0
+        assert proc.wait(timeout=WAIT_S) == 0
         assert "97 1 #" in proc.stderr.read()
     finally:
         if proc.poll() is None:
