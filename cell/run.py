@@ -73,6 +73,7 @@ def _execute(
     t0 = time.monotonic()
     store.clock = (lambda: world.clock_s) if world is not None else (lambda: time.monotonic() - t0)
     checkpoint = _checkpointer(store, progress, world)
+    ctx.commit = lambda: checkpoint(store.state)  # an irreversible act's intent, before the act
     line = ProgressLine(loaded, progress, "sim" if world is not None else "t", store.clock)
 
     def on_transition(t: dict) -> None:

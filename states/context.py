@@ -73,6 +73,9 @@ class Progress:
     faults: list[str] = field(default_factory=list)
     printed_tasks: list[int] = field(default_factory=list)  # print tasks finished
     inspected_tasks: list[int] = field(default_factory=list)  # inspect tasks finished
+    #: the irreversible act under way, committed before it is done and cleared once its outcome is recorded
+    #: (``{"act": "release", "placement": {...}}``): a run stopped in between resolves it by looking
+    intent: dict[str, Any] | None = None
     done: bool = False
 
     def to_json(self) -> dict[str, Any]:
@@ -90,6 +93,7 @@ class Progress:
             "faults": list(self.faults),
             "printed_tasks": list(self.printed_tasks),
             "inspected_tasks": list(self.inspected_tasks),
+            "intent": self.intent,
             "done": self.done,
         }
 
@@ -116,6 +120,7 @@ class RunContext:
     save_map: Callable[[Any, str], None] | None = None  # keeps a print's deposit map (.npy and .png)
     save_text: Callable[[str, str], str] | None = None  # keeps a text artifact at a path within the run
     artifact_path: Callable[[str], Any] | None = None  # where an artifact written by its own writer goes
+    commit: Callable[[], None] = lambda: None  # writes the checkpoint now (before an irreversible act)
     profiler: Profiler | None = None
     pose_stream: PoseStream | None = None
     # reports of the inspections done (for the summary), and their results (for the sim's scoring)

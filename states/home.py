@@ -4,6 +4,7 @@ the finished tasks. Where the cell goes next the machine's table decides (:mod:`
 from __future__ import annotations
 
 from states.context import RowState, RunContext
+from states.place import resolve_release
 from states.targets import allowed_materials
 from states.triggers import Trigger
 from vision.poses import pose_from_xyzrpy
@@ -32,7 +33,11 @@ def run(ctx: RunContext) -> Trigger:
     ctx.travel(pose_from_xyzrpy(ctx.profile.poses.home), joint=True)
     if ctx.progress.holding is not None:
         if ctx.vacuum_sensed():
+            ctx.progress.intent = None  # the release did not happen: Place does it again
             return Trigger.HOMED  # resumed with a part in hand: the table takes it to Place
+        if ctx.progress.intent is not None and ctx.progress.intent.get("act") == "release":
+            resolve_release(ctx)  # let go, or lost? the camera looks at the target
+    if ctx.progress.holding is not None:
         ctx.event("part_lost", material=ctx.progress.holding)
         ctx.progress.holding = None
         ctx.vacuum(False)
