@@ -142,6 +142,12 @@ class RealSenseCamera:
     """A D435: live (``serial``, or the only one attached) or a recording (``recording``).
 
     ``context`` is the ``rs.context`` to find live cameras in (a software device's context in tests).
+
+    The :class:`~drivers.protocols.Camera` attributes: ``K`` (the colour stream's 3x3 intrinsics, px),
+    ``width`` and ``height`` (px, the colour stream's, which the aligned depth has too) are read from the
+    device by :meth:`connect`: before it they are ``None`` (the settings only *ask* for a size, and a
+    recording has its own). ``serial`` is the one asked for, or ``""`` for "the only camera" or a recording
+    until connected. They stay as they were after :meth:`close`.
     """
 
     def __init__(
@@ -166,11 +172,27 @@ class RealSenseCamera:
         self._filters: list = []
         self._depth_scale_mm = 1.0
         self._K: np.ndarray | None = None
+        self._size: tuple[int, int] | None = None
         self._dist: np.ndarray | None = None
         self._dist_model = ""
         self._closed = False
         self.frames_delivered = 0
         self.info: dict[str, Any] = {}
+
+    @property
+    def K(self) -> np.ndarray | None:
+        """The colour stream's intrinsics (3x3, px) once connected; ``None`` before."""
+        return None if self._K is None else self._K.copy()
+
+    @property
+    def width(self) -> int | None:
+        """The colour stream's width (px) once connected; ``None`` before."""
+        return None if self._size is None else self._size[0]
+
+    @property
+    def height(self) -> int | None:
+        """The colour stream's height (px) once connected; ``None`` before."""
+        return None if self._size is None else self._size[1]
 
     # -- lifecycle -------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -248,6 +270,7 @@ class RealSenseCamera:
         color = profile.get_stream(rs.stream.color).as_video_stream_profile()
         intr = color.get_intrinsics()
         self._K = intrinsics(intr.fx, intr.fy, intr.ppx, intr.ppy)
+        self._size = (int(intr.width), int(intr.height))
         self._dist = np.asarray(intr.coeffs, float)
         self._dist_model = str(intr.model).split(".")[-1]
         self._align = rs.align(rs.stream.color)
