@@ -14,11 +14,11 @@ The wrappers here (:class:`AirRobot`, :class:`AirExtruder`) have the lifecycle o
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from cell.air import AirExtruder, AirRobot
 from cell.runs import RunError
 from drivers.errors import DeviceError
 from drivers.lifecycle import Lifecycle
@@ -37,7 +37,7 @@ from recipes.schema import CellProfile
 from states.context import Progress
 from vision.errors import CellError
 from vision.frame import Frame
-from vision.poses import invert, pose_from_xyzrpy
+from vision.poses import pose_from_xyzrpy
 
 ABB_DEFAULT_PORT = 5000
 _URL = re.compile(r"^(?P<scheme>abb|ur)://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\])(?::(?P<port>\d{1,5}))?/?$")
@@ -163,79 +163,6 @@ def needs_vacuum(profile: CellProfile, tools_used: set[str]) -> bool:
     return any(t.kind == "vacuum" and t.vacuum_output is not None for t in profile.tools if t.name in tools_used)
 
 
-class AirRobot(Lifecycle):
-    """A real robot moving through a simulated world (an air run).
-
-    Motion, tool and pose go to the real robot; after each motion the simulated world follows the pose
-    the real robot reports, so the sim camera renders from where the real arm is. Digital I/O (the
-    vacuum) stays in the sim: nothing is gripped on the real cell. ``connect()`` / ``close()`` connect and
-    close both; ``stop()`` and ``time_s()`` (the sim's clock) work at any time.
-    """
-
-    device_kind = "robot"
-
-    def __init__(self, real: Robot, sim: SimRobot) -> None:
-        self.real, self.sim = real, sim
-        self.name = f"{real.name} (air run)"
-
-    def __getattr__(self, attr: str):
-        return getattr(self.real, attr)
-
-    def _connect(self) -> None:
-        self.real.connect()
-        self.sim.connect()
-
-    def _close(self) -> None:
-        try:
-            self.real.close()
-        finally:
-            self.sim.close()
-
-    def follow(self) -> np.ndarray:
-        """Put the simulated flange where the real robot's is; returns the real TCP pose."""
-        self._require()
-        T = self.real.tcp_pose()
-        w = self.sim.world
-        w.move_flange(T @ invert(w.tool().T_flange_tcp))
-        return T
-
-    def move_linear(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None = None) -> None:
-        self._require()
-        self.real.move_linear(T_base_tcp, speed_mm_s, tool=tool)
-        self.sim.move_linear(self.real.tcp_pose(), speed_mm_s, tool=tool)
-
-    def move_joint(self, T_base_tcp: np.ndarray, speed_mm_s: float, tool: str | None = None) -> None:
-        self._require()
-        self.real.move_joint(T_base_tcp, speed_mm_s, tool=tool)
-        self.sim.move_joint(self.real.tcp_pose(), speed_mm_s, tool=tool)
-
-    def tcp_pose(self) -> np.ndarray:
-        self._require()
-        return self.real.tcp_pose()
-
-    def set_tool(self, name: str, T_flange_tcp: np.ndarray) -> None:
-        self._require()
-        self.real.set_tool(name, T_flange_tcp)
-        self.sim.set_tool(name, T_flange_tcp)
-
-    def set_digital_output(self, channel: int, on: bool) -> None:
-        self._require()
-        self.sim.set_digital_output(channel, on)
-
-    def digital_input(self, channel: int) -> bool:
-        self._require()
-        return self.sim.digital_input(channel)
-
-    def stop(self) -> None:
-        try:
-            self.real.stop()
-        finally:
-            self.sim.stop()
-
-    def time_s(self) -> float:
-        return self.sim.time_s()
-
-
 def make_extruder(choice: str | None, profile: CellProfile):
     """A real extruder board (not connected): the ``--extruder`` device or pyserial URL, else the profile's."""
     from drivers.marlin import MarlinExtruder
@@ -246,58 +173,6 @@ def make_extruder(choice: str | None, profile: CellProfile):
         raise DeviceError("no extruder device: give --extruder DEVICE or extruder: {kind: marlin, port: ...}")
     kw = {"baud": e.baud, "max_feed_chunk_mm": e.max_feed_chunk_mm} if e is not None else {}
     return MarlinExtruder(port, **kw)
-
-
-class AirExtruder(Lifecycle):
-    """A real extruder board feeding into a simulated world: the real board is commanded, and the sim
-    deposits what it was commanded to feed (so the map sees the commanded print). ``connect()`` / ``close()``
-    connect and close both; ``safe_off()`` works at any time."""
-
-    device_kind = "extruder"
-
-    def __init__(self, real: Extruder, sim: SimExtruder) -> None:
-        self.real, self.sim = real, sim
-        self.name = f"{real.name} (sim world)"
-
-    def _connect(self) -> None:
-        self.real.connect()
-        self.sim.connect()
-
-    def _close(self) -> None:
-        try:
-            self.real.close()
-        finally:
-            self.sim.close()
-
-    def set_temperature(
-        self,
-        target_c: float,
-        wait: bool = False,
-        timeout_s: float = 600.0,
-        progress: Callable[[float, float], None] | None = None,
-    ) -> None:
-        self._require()
-        self.real.set_temperature(target_c, wait=wait, timeout_s=timeout_s, progress=progress)
-        self.sim.target_c = self.sim.temperature_c = float(target_c)
-
-    def temperature(self) -> tuple[float, float]:
-        self._require()
-        return self.real.temperature()
-
-    def feed(self, length_mm: float, feedrate_mm_s: float) -> None:
-        self._require()
-        self.real.feed(length_mm, feedrate_mm_s)
-        self.sim.pending_mm += float(length_mm)
-
-    def wait_idle(self, timeout_s: float = 120.0) -> None:
-        self._require()
-        self.real.wait_idle(timeout_s)
-
-    def safe_off(self) -> None:
-        try:
-            self.real.safe_off()
-        finally:
-            self.sim.safe_off()
 
 
 # -- the simulated cell's drivers ---------------------------------------------------------------------

@@ -82,55 +82,29 @@ def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
         cam_tool = tools[p.camera.tool]
         T_flange_cam = cam_tool.T_flange_tcp @ pose_from_xyzrpy(p.camera.T_tcp_cam) @ mounting_error(seed)
     board = Chessboard(tuple(p.chessboard.pattern), p.chessboard.square_mm, pose_from_xyzrpy(p.chessboard.pose))
+    inspections = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
+    parts = stock(loaded) if p.bed is None and not inspections else []
+    home = pose_from_xyzrpy(p.poses.home)
+    world = build_world(parts, board, tools, p.tools[0].name, T_flange_cam, home, seed, _table_z(loaded), faults)
+    if p.bed is not None:  # a printing cell: the bed, with leftover strands of earlier prints
+        world.bed = PrintBed(pose_from_xyzrpy(p.bed.pose), size_mm=tuple(p.bed.size), seed=seed)
+        world.bed.add_leftovers(6)
+    elif inspections:
+        _lay_inspections(world, loaded, seed)
+    return world
+
+
+def _table_z(loaded: LoadedRecipe) -> float:
+    """The height of the table the world stands on: the print bed's, the lowest tape path's, or the lowest
+    pickup zone's."""
+    p = loaded.profile
     if p.bed is not None:
-        return _print_world(loaded, tools, T_flange_cam, board, seed, faults)
+        return float(pose_from_xyzrpy(p.bed.pose)[2, 3])
     inspections = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
     if inspections:
-        return _inspection_world(loaded, inspections, tools, T_flange_cam, board, seed, faults)
-    return build_world(
-        stock(loaded),
-        board,
-        tools,
-        p.tools[0].name,
-        T_flange_cam,
-        pose_from_xyzrpy(p.poses.home),
-        seed,
-        table_z=min((z.z for z in p.pickup_zones), default=0.0),
-        faults=faults,
-    )
-
-
-def _print_world(loaded, tools, T_flange_cam, board, seed, faults) -> SimWorld:
-    """A printing cell's world: the bed (with leftover strands of earlier prints) and the extruder."""
-    p = loaded.profile
-    T_bed = pose_from_xyzrpy(p.bed.pose)
-    world = build_world(
-        [],
-        board,
-        tools,
-        p.tools[0].name,
-        T_flange_cam,
-        pose_from_xyzrpy(p.poses.home),
-        seed,
-        table_z=float(T_bed[2, 3]),
-        faults=faults,
-    )
-    bed = PrintBed(T_bed, size_mm=tuple(p.bed.size), seed=seed)
-    bed.add_leftovers(6)
-    world.bed = bed
-    return world
-
-
-def _inspection_world(loaded, tasks, tools, T_flange_cam, board, seed, faults) -> SimWorld:
-    """An inspection cell's world: the draped parts of its fibre tasks and the tapes of its tape tasks."""
-    p = loaded.profile
-    tapes = [t for t in tasks if t.inspect == "tape"]
-    table_z = min((min(q[2] for q in t.path) for t in tapes), default=0.0)
-    world = build_world(
-        [], board, tools, p.tools[0].name, T_flange_cam, pose_from_xyzrpy(p.poses.home), seed, table_z, faults
-    )
-    _lay_inspections(world, loaded, seed)
-    return world
+        tapes = [t for t in inspections if t.inspect == "tape"]
+        return min((min(q[2] for q in t.path) for t in tapes), default=0.0)
+    return min((z.z for z in p.pickup_zones), default=0.0)
 
 
 def _lay_inspections(world: SimWorld, loaded: LoadedRecipe, seed: int) -> None:

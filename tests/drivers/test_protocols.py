@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from cell.devices import AirExtruder, AirRobot, RecordingCamera, guard, sim_drivers
+from cell.air import AirExtruder, AirRobot
+from cell.devices import RecordingCamera, guard, sim_drivers
 from drivers.abb import ABBRobot
 from drivers.errors import ConnectionLost
 from drivers.marlin import MarlinExtruder
