@@ -16,13 +16,14 @@ import numpy as np
 
 from drivers.world.bed import PrintBed
 from drivers.world.faults import FaultPlan
-from drivers.world.scene import Chessboard
+from drivers.world.layout import ZoneStock, pickup_piles
+from drivers.world.scene import Chessboard, Scene
 from drivers.world.tape import SimTape, TapeDefect
 from drivers.world.textile import TextilePart, TextileScene, TextileSpec
-from drivers.world.world import SimTool, SimWorld, ZoneStock, build_world
+from drivers.world.world import SimTool, SimWorld
 from recipes.loader import LoadedRecipe
 from recipes.schema import FibreInspectTask, TapeInspectTask
-from vision.poses import pose_from_xyzrpy
+from vision.poses import invert, pose_from_xyzrpy
 
 SPARE_PARTS = 1
 
@@ -84,8 +85,15 @@ def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
     board = Chessboard(tuple(p.chessboard.pattern), p.chessboard.square_mm, pose_from_xyzrpy(p.chessboard.pose))
     inspections = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
     parts = stock(loaded) if p.bed is None and not inspections else []
-    home = pose_from_xyzrpy(p.poses.home)
-    world = build_world(parts, board, tools, p.tools[0].name, T_flange_cam, home, seed, _table_z(loaded), faults)
+    first = tools[p.tools[0].name]
+    world = SimWorld(
+        scene=Scene(boxes=pickup_piles(parts, seed), chessboard=board, table_z=_table_z(loaded)),
+        tools=tools,
+        T_flange_cam=np.asarray(T_flange_cam, float),
+        T_base_flange=pose_from_xyzrpy(p.poses.home) @ invert(first.T_flange_tcp),
+        active_tool=first.name,
+        faults=faults,
+    )
     if p.bed is not None:  # a printing cell: the bed, with leftover strands of earlier prints
         world.bed = PrintBed(pose_from_xyzrpy(p.bed.pose), size_mm=tuple(p.bed.size), seed=seed)
         world.bed.add_leftovers(6)

@@ -6,7 +6,7 @@ Ground truth stays here, in the sim: the controller only ever sees frames. Tests
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -231,3 +231,61 @@ def score_detections(truth: list[PartTruth], detections, max_error_mm: float = 1
             yerr.append(float(axis_angle_difference_deg(best.yaw_deg, d.yaw_deg)))
     visible = [p.index for p in truth if p.fully_visible]
     return DetectionScore(sum(i in matched for i in visible), len(visible), fp, cerr, yerr, matched)
+
+
+@dataclass
+class ZoneStock:
+    """What the sim lays out on one pickup zone: its area and height, and parts per material.
+
+    Parts come in piles of one material, at most ``max_stack`` high, the piles laid out at random
+    (turned by up to ``yaw_range_deg``), each part of a pile a little off the one below it.
+    """
+
+    area: tuple[float, float, float, float]
+    z: float
+    parts: Mapping[str, tuple[tuple[float, float, float], int]]  # material -> (size, count)
+    max_stack: int = 4
+    yaw_range_deg: float = 90.0
+
+
+def pickup_piles(zones: Sequence[ZoneStock], seed: int) -> list[Box]:
+    """Every zone's parts in piles of one material laid out at random (seeded), named ``p000``, ``p001``..."""
+    boxes: list[Box] = []
+    k = 0
+    for zi, zone in enumerate(zones):
+        rng = np.random.default_rng([seed, zi])
+        piles: list[tuple[str, int]] = []
+        for m, (_, n) in zone.parts.items():
+            full, rest = divmod(n, zone.max_stack)
+            piles += [(m, zone.max_stack)] * full + ([(m, rest)] if rest else [])
+        order = rng.permutation(len(piles))
+        piles = [piles[i] for i in order]
+        materials = {m: size for m, (size, _) in zone.parts.items()}
+        for _attempt in range(200):
+            layout = random_pickup_scene(
+                materials,
+                len(piles),
+                int(rng.integers(1 << 31)),
+                area=zone.area,
+                stack_probability=0.0,
+                gap_mm=20.0,
+                table_z=zone.z,
+                names=[m for m, _ in piles],
+                yaw_range_deg=zone.yaw_range_deg,
+            )
+            if len(layout.boxes) == len(piles):
+                break
+        else:
+            raise ValueError(f"pickup zone {zi}: no room for {len(piles)} piles in {zone.area}")
+        for base, (m, height) in zip(layout.boxes, piles, strict=True):
+            T = base.T_base_box
+            yaw0 = yaw_deg(T)
+            x0, y0, z = T[0, 3], T[1, 3], T[2, 3]
+            for level in range(height):
+                dx, dy = (0.0, 0.0) if level == 0 else rng.uniform(-12.0, 12.0, 2)
+                dyaw = 0.0 if level == 0 else rng.uniform(-3.0, 3.0)
+                pose = pose_from_xyzrpy([x0 + dx, y0 + dy, z, 0.0, 0.0, yaw0 + dyaw])
+                boxes.append(Box(base.size, pose, tinted_color(m, rng), m, f"p{k:03d}"))
+                k += 1
+                z += base.size[2]
+    return boxes

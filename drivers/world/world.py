@@ -11,7 +11,6 @@ position and yaw, so a sloppy pick gives a sloppy place.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -19,7 +18,6 @@ import numpy as np
 
 from drivers.world.bed import PrintBed
 from drivers.world.faults import FaultPlan
-from drivers.world.layout import random_pickup_scene, tinted_color
 from drivers.world.scene import Box, Chessboard, Scene
 from drivers.world.tape import SimTape
 from drivers.world.textile import TextileScene
@@ -250,80 +248,3 @@ class SimWorld:
             textile=None if d.get("textile") is None else TextileScene.from_json(d["textile"]),
             tapes=[SimTape.from_json(t) for t in d.get("tapes", [])],
         )
-
-
-@dataclass
-class ZoneStock:
-    """What the sim lays out on one pickup zone: its area and height, and parts per material.
-
-    Parts come in piles of one material, at most ``max_stack`` high, the piles laid out at random
-    (turned by up to ``yaw_range_deg``), each part of a pile a little off the one below it.
-    """
-
-    area: tuple[float, float, float, float]
-    z: float
-    parts: Mapping[str, tuple[tuple[float, float, float], int]]  # material -> (size, count)
-    max_stack: int = 4
-    yaw_range_deg: float = 90.0
-
-
-def build_world(
-    zones: Sequence[ZoneStock],
-    chessboard: Chessboard,
-    tools: Mapping[str, SimTool],
-    active_tool: str,
-    T_flange_cam: np.ndarray,
-    T_base_tcp_home: np.ndarray,
-    seed: int,
-    table_z: float = 0.0,
-    faults: FaultPlan | None = None,
-) -> SimWorld:
-    """A world with every zone's parts in piles laid out at random, seeded."""
-    boxes: list[Box] = []
-    k = 0
-    for zi, zone in enumerate(zones):
-        rng = np.random.default_rng([seed, zi])
-        piles: list[tuple[str, int]] = []
-        for m, (_, n) in zone.parts.items():
-            full, rest = divmod(n, zone.max_stack)
-            piles += [(m, zone.max_stack)] * full + ([(m, rest)] if rest else [])
-        order = rng.permutation(len(piles))
-        piles = [piles[i] for i in order]
-        materials = {m: size for m, (size, _) in zone.parts.items()}
-        for _attempt in range(200):
-            layout = random_pickup_scene(
-                materials,
-                len(piles),
-                int(rng.integers(1 << 31)),
-                area=zone.area,
-                stack_probability=0.0,
-                gap_mm=20.0,
-                table_z=zone.z,
-                names=[m for m, _ in piles],
-                yaw_range_deg=zone.yaw_range_deg,
-            )
-            if len(layout.boxes) == len(piles):
-                break
-        else:
-            raise ValueError(f"pickup zone {zi}: no room for {len(piles)} piles in {zone.area}")
-        for base, (m, height) in zip(layout.boxes, piles, strict=True):
-            T = base.T_base_box
-            yaw0 = yaw_deg(T)
-            x0, y0, z = T[0, 3], T[1, 3], T[2, 3]
-            for level in range(height):
-                dx, dy = (0.0, 0.0) if level == 0 else rng.uniform(-12.0, 12.0, 2)
-                dyaw = 0.0 if level == 0 else rng.uniform(-3.0, 3.0)
-                pose = pose_from_xyzrpy([x0 + dx, y0 + dy, z, 0.0, 0.0, yaw0 + dyaw])
-                boxes.append(Box(base.size, pose, tinted_color(m, rng), m, f"p{k:03d}"))
-                k += 1
-                z += base.size[2]
-    scene = Scene(boxes=boxes, chessboard=chessboard, table_z=table_z)
-    tool = tools[active_tool]
-    return SimWorld(
-        scene=scene,
-        tools=dict(tools),
-        T_flange_cam=np.asarray(T_flange_cam, float),
-        T_base_flange=T_base_tcp_home @ invert(tool.T_flange_tcp),
-        active_tool=active_tool,
-        faults=faults or FaultPlan(),
-    )
