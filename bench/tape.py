@@ -20,7 +20,7 @@ import time
 
 from _common import np  # first: it limits numpy and OpenCV to one thread
 
-from drivers.sim.rig import build_scan_cell
+from makers.scan_rig import build_scan_cell
 from drivers.world.tape import SimTape, TapeDefect
 from vision.profiles import windows
 from vision.tape import analyse_window

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from makers.scan_rig import DEFAULT_T_TCP_SENSOR, build_scan_cell, scan_poses
 
 from drivers.errors import ConnectionLost, DriverError
 from drivers.sim.profiler import motion_pose
-from drivers.sim.rig import DEFAULT_T_TCP_SENSOR, build_scan_cell, scan_poses
 from drivers.world.tape import SimTape, TapeDefect
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 from vision.profiles import windows
