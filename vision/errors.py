@@ -26,7 +26,7 @@ class with its module (``tests/vision/test_errors.py`` checks this drawing again
     │   └── EndOfRecording              (drivers.realsense)    a recording played back has no more frames
     ├── RoutineError                    (states.context)       a state's routine cannot go on (no part, no vacuum)
     ├── RoutingError                    (cell.machine)         a routine's outcome fires no transition (to Fault)
-    ├── RunError                        (cell.run)             a run cannot be started or resumed
+    ├── RunError                        (cell.runs)            a run cannot be started or resumed
     ├── RunFolderBusy                   (cell.runs)            another process owns the run folder
     └── UsageError                      (cell.cli)             the command line itself is wrong
 
