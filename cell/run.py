@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from cell.checkpoint import check_run_info, progress_problem, read_run_file, restore_progress, restore_world
 from cell.devices import (
     Devices,
     RecordingCamera,
@@ -33,6 +34,7 @@ from drivers.realsense import RecordingWriter
 from drivers.world.build import build_sim
 from drivers.world.faults import FaultPlan
 from drivers.world.world import SimWorld
+from recipes.errors import RecipeError
 from recipes.loader import LoadedRecipe, load_recipe
 from states.context import Progress, RunContext
 from vision.errors import CellError
@@ -276,25 +278,28 @@ def _resume(
     robot_url: str | None,
     speed_scale: float | None,
 ) -> RunResult:
-    try:
-        info = json.loads((run_dir / "run.json").read_text())
-        ckpt = json.loads((run_dir / "checkpoint.json").read_text())
-    except FileNotFoundError as exc:
-        raise RunError(f"{run_dir}: not a run folder (no {Path(exc.filename).name})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
-        raise RunError(f"{run_dir}: damaged run files ({exc})") from None
-    if not isinstance(info, dict) or not isinstance(ckpt, dict) or not isinstance(ckpt.get("progress"), dict):
+    info = read_run_file(run_dir, "run.json")
+    check_run_info(run_dir, info)
+    ckpt = read_run_file(run_dir, "checkpoint.json")
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("progress"), dict):
         raise RunError(f"{run_dir}: damaged run files (run.json or checkpoint.json is not a run's record)")
+    if not isinstance(ckpt.get("state"), str):
+        raise RunError(f"{run_dir}: damaged checkpoint (no state)")
     world_json = ckpt.get("world") if info.get("sim") else None
     if info.get("sim") and not isinstance(world_json, dict):
         raise RunError(f"{run_dir}: damaged run files (the checkpoint of a dry run holds no sim world)")
-    try:
-        progress = Progress.from_json(ckpt["progress"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise RunError(f"{run_dir}: damaged checkpoint ({type(exc).__name__}: {exc})") from None
+    progress = restore_progress(run_dir, ckpt["progress"])
     if progress.done:
         raise RunError(f"{run_dir}: the run is already complete")
-    loaded = load_recipe(info["recipe"])
+    try:
+        loaded = load_recipe(info["recipe"])
+    except RecipeError:  # not repeated here: the file run.json names may not be a recipe at all
+        raise RunError(
+            f"{run_dir}: the recipe it ran, {info['recipe']}, does not load (cell validate says why)"
+        ) from None
+    problem = progress_problem(progress, loaded)
+    if problem:
+        raise RunError(f"{run_dir}: damaged checkpoint (progress.{problem})")
     task = loaded.recipe.tasks[progress.task] if progress.task < len(loaded.recipe.tasks) else None
     if task is not None and task.kind == "print":
         raise RunError(
@@ -307,10 +312,7 @@ def _resume(
         raise RunError(f"{run_dir}: the run used the robot {recorded}; it cannot be resumed with {url}")
     world = None
     if world_json is not None:
-        try:
-            world = SimWorld.from_json(world_json)
-        except (TypeError, ValueError, KeyError, IndexError) as exc:
-            raise RunError(f"{run_dir}: damaged checkpoint: its sim world ({type(exc).__name__}: {exc})") from None
+        world = restore_world(run_dir, world_json, loaded, info)
         for f in world.faults.faults:
             f.fired = True
     scale = float(info.get("speed_scale", 1.0) if speed_scale is None else speed_scale)
@@ -326,9 +328,11 @@ def _resume(
 
 
 def run_robot(run_dir: str | Path) -> RobotURL:
-    """The robot a run folder's run used."""
+    """The robot a run folder's run used (``sim`` when its ``run.json`` cannot say: :func:`resume_run` then
+    says what is wrong with the folder)."""
     try:
-        info = json.loads((Path(run_dir) / "run.json").read_text())
-    except (OSError, json.JSONDecodeError):
+        info = read_run_file(Path(run_dir), "run.json")
+    except RunError:
         return RobotURL("sim")
-    return parse_robot_url(info.get("robot", "sim"))
+    robot = info.get("robot", "sim") if isinstance(info, dict) else "sim"
+    return parse_robot_url(robot if isinstance(robot, str) else "sim")

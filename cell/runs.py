@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import re
 import time
@@ -29,21 +30,42 @@ from vision.overlay import save_png
 FRAME_POLICIES = ("all", "decisions", "none")
 
 
-def _jsonable(v: Any) -> Any:
+def finite_json(v: Any) -> Any:
+    """``v`` as plain JSON data: NumPy arrays and numbers as lists and numbers, paths as text, tuples as lists,
+    mapping keys as text, and every NaN or infinite number as ``None`` (``null``), so that the text
+    :func:`json_text` makes of it is strict JSON (``allow_nan=False``), which every reader accepts."""
+    if isinstance(v, dict):
+        return {k if isinstance(k, str) else str(finite_json(k)): finite_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [finite_json(x) for x in v]
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, int):
+        return v
     if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
+        return finite_json(v.tolist())
+    if isinstance(v, np.generic):
+        return finite_json(v.item())
     if isinstance(v, Path):
         return str(v)
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
+def json_text(obj: Any, indent: int | None = None) -> str:
+    """Strict JSON text of ``obj`` (:func:`finite_json`): what the cell writes everywhere (summaries, event
+    logs, checkpoints, ``--json`` outputs)."""
+    return json.dumps(finite_json(obj), indent=indent, allow_nan=False)
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as strict JSON (:func:`json_text`) at ``path``, atomically (a temporary file, then a
+    rename)."""
+    text = json_text(obj, indent=1) + "\n"
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, default=_jsonable)
-        fh.write("\n")
+        fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -131,7 +153,7 @@ class RunStore:
             "event": kind,
         }
         rec.update(data)
-        self._events.write(json.dumps(rec, default=_jsonable) + "\n")
+        self._events.write(json_text(rec) + "\n")
         self._events.flush()
 
     def transition(self, t: dict) -> None:
@@ -167,21 +189,22 @@ class RunStore:
         return p
 
     def _submit(self, fn, *args) -> None:
-        still = []
-        for f in self._pending:
-            if f.done():
-                f.result()  # a write error surfaces now, not at the end of the run
-            else:
-                still.append(f)
+        done = [f for f in self._pending if f.done()]
+        still = [f for f in self._pending if not f.done()]
         while len(still) > 8:  # keep at most a few frames waiting in memory
-            still.pop(0).result()
+            f = still.pop(0)
+            f.exception()  # waits
+            done.append(f)
         self._pending = [*still, self._writer.submit(fn, *args)]
+        for f in done:  # a write error surfaces now, not at the end of the run, and once (it leaves _pending)
+            f.result()
 
     def flush(self) -> None:
-        """Wait for the artifacts being written; raises the first write error."""
+        """Wait for the artifacts being written; raises the first write error (each error is raised once)."""
         pending, self._pending = self._pending, []
-        for f in pending:
-            f.result()
+        errors = [e for e in (f.exception() for f in pending) if e is not None]
+        if errors:
+            raise errors[0]
 
     def write_json(self, name: str, obj: Any) -> Path:
         p = self.path / name
@@ -189,8 +212,18 @@ class RunStore:
         return p
 
     def close(self) -> None:
+        """Wait for the artifacts being written, then release the folder. A write error not raised before is
+        reported once, as an ``artifact_write_failed`` event, not raised: the run's end (its summary) is
+        already written and must not be lost to it."""
         try:
-            self.flush()
+            pending, self._pending = self._pending, []
+            for f in pending:
+                exc = f.exception()
+                if exc is not None:
+                    try:
+                        self.event("artifact_write_failed", error=f"{type(exc).__name__}: {exc}")
+                    except (OSError, ValueError):
+                        pass  # the event log itself cannot be written: nothing more to report it in
         finally:
             self._writer.shutdown(wait=True)
             self._events.close()

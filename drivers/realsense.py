@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConnectionLost, DriverError, DriverTimeout
+from drivers.errors import ConnectionLost, DeviceError, DriverError, DriverTimeout
 from vision.camera import intrinsics
 from vision.errors import NoValidDepth
 from vision.frame import Frame
@@ -124,13 +124,51 @@ def list_cameras(context=None) -> list[dict[str, Any]]:
 
 
 def recording_streams(path: str | Path) -> list[dict[str, Any]]:
-    """The video streams in a recording, as :func:`describe_device` lists them."""
+    """The video streams in a recording, as :func:`describe_device` lists them; a file pyrealsense2 cannot
+    read as a recording raises :class:`~drivers.errors.DeviceError`."""
     rs = _rs()
-    dev = rs.context().load_device(str(path))
+    _check_recording(path)
     try:
-        return describe_device(dev)["profiles"]
-    finally:
-        del dev
+        dev = rs.context().load_device(str(path))
+        try:
+            return describe_device(dev)["profiles"]
+        finally:
+            del dev
+    except RuntimeError as exc:  # SQLite error (26), "Key not found: encoding", a bad version line...
+        raise _unreadable(path, exc) from exc
+
+
+#: The ROS 2 message types of images: a ``.db3`` recording holds at least one such topic.
+_IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+
+
+def _check_recording(path: str | Path) -> None:
+    """Refuse a ``.db3`` that is not a recording before pyrealsense2 sees it: an SQLite file without the
+    ``topics`` table or without an image topic (pyrealsense2 2.59 waits forever on some such files)."""
+    if Path(path).suffix != ".db3":
+        return
+    import sqlite3
+    from urllib.parse import quote
+
+    try:
+        con = sqlite3.connect(f"file:{quote(str(Path(path).resolve()))}?mode=ro", uri=True)
+        try:
+            types = {row[0] for row in con.execute("SELECT type FROM topics")}
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise _unreadable(path, exc) from exc
+    if not types & set(_IMAGE_TYPES):
+        raise DeviceError(
+            f"{path} is not a readable RealSense recording (.db3 or .bag): it holds no images", "realsense"
+        )
+
+
+def _unreadable(path: str | Path, exc: BaseException) -> DeviceError:
+    """The error of a file pyrealsense2 cannot play: what the SDK said, shortened (it names no content)."""
+    said = " ".join(str(exc).split())
+    said = said if len(said) <= 160 else said[:157] + "..."
+    return DeviceError(f"{path} is not a readable RealSense recording (.db3 or .bag): {said}", "realsense")
 
 
 def _streams_text(profiles: list[dict[str, Any]]) -> str:
@@ -205,7 +243,11 @@ class RealSenseCamera:
         if self.recording is not None:
             if not self.recording.is_file():
                 raise ConnectionLost(f"recording {self.recording} does not exist", self.name)
-            cfg.enable_device_from_file(str(self.recording), repeat_playback=False)
+            _check_recording(self.recording)
+            try:
+                cfg.enable_device_from_file(str(self.recording), repeat_playback=False)
+            except RuntimeError as exc:
+                raise _unreadable(self.recording, exc) from exc
         else:
             devices = list(ctx.query_devices())
             if not devices:
@@ -252,6 +294,11 @@ class RealSenseCamera:
         self._pipe = pipe
         try:
             self._configure(rs, profile)
+        except RuntimeError as exc:
+            self._stop()
+            if self.recording is not None:
+                raise _unreadable(self.recording, exc) from exc
+            raise
         except BaseException:
             self._stop()
             raise

@@ -9,15 +9,19 @@ from vision.errors import CellError
 
 @dataclass(frozen=True)
 class Problem:
-    """One problem: the file, the 1-based line (or None), the field path and what is wrong."""
+    """One problem: the file, the 1-based line (or None), the field path, what is wrong, and the 1-based
+    column when it is known (``file:line:column:``)."""
 
     file: str
     line: int | None
     path: str
     message: str
+    column: int | None = None
 
     def __str__(self) -> str:
         where = f"{self.file}:{self.line}" if self.line else self.file
+        if self.line and self.column:
+            where += f":{self.column}"
         return f"{where}: {self.path}: {self.message}" if self.path else f"{where}: {self.message}"
 
 

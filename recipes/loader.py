@@ -1,8 +1,32 @@
-"""Loading YAML files against the schema, with every problem reported as ``file:line: path: message``."""
+"""Loading YAML files against the schema, with every problem reported as ``file:line: path: message``.
+
+Recipes and cell profiles are files people share, so what they make the cell read is limited:
+
+- **Where.** Every file a recipe or a profile names (the recipe's ``cell``, a print's ``toolpath.csv``, the
+  camera's ``calibration``) is resolved (symbolic links followed) relative to the file that names it and
+  read only when it lies inside that file's folder or below it, inside a folder the cell profile lists in
+  ``data_dirs`` (the recipe's files and the profile's own), or inside the bundled examples
+  (:data:`BUNDLED`, this package's folder: its cells and toolpath). A cell profile is found in the
+  recipe's folder or the bundled examples only (its ``data_dirs`` are not known before it is read).
+  Below those folders, hidden files and folders (a name starting with ``.``) are refused. Anything else
+  is refused with the file, line and column of the field that names it, and the path as written.
+- **What.** Only regular files (not ``/dev/zero``, a FIFO, a socket, a folder), of at most
+  :data:`MAX_FILE_BYTES` (YAML: :data:`MAX_YAML_BYTES`), of UTF-8 text without NUL bytes.
+- **What a message says of them.** Nothing of a file's content, except that a CSV line that is not a
+  point may be quoted (at most :data:`QUOTE_CHARS` printable characters of it) when the file is the
+  recipe's own data: in the recipe's folder or the bundled examples (not in ``data_dirs``). YAML itself is
+  parsed with the limits of :mod:`recipes.yaml_lines` (aliases, nesting, integers, finite numbers).
+- **What it costs.** Meshes, maps, scans and camera images a recipe asks for are sized at load time
+  against the limits of the code that would allocate them.
+"""
 
 from __future__ import annotations
 
 import csv
+import math
+import os
+import stat
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -13,10 +37,144 @@ from pydantic import BaseModel, ValidationError
 
 from recipes.errors import Problem, RecipeError
 from recipes.schema import CellProfile, MaterialsBlock, PrintTask, Recipe
-from recipes.yaml_lines import line_of, load_yaml_with_lines
+from recipes.yaml_lines import Refused, column_of, line_of, load_yaml_with_lines
+from vision.frame import MAX_FRAME_PIXELS
 from vision.materials import Material
+from vision.profiles import MAX_RECORDING_POINTS
+from vision.surface import MAX_MESH_NODES, grid_nodes
 
 M = TypeVar("M", bound=BaseModel)
+
+#: The bundled examples (this package's folder: ``cells/``, the example recipes and toolpath), which any
+#: recipe may name.
+BUNDLED = Path(__file__).resolve().parent
+#: The largest data file (a toolpath or a path CSV, a calibration file) the cell reads for a recipe, bytes.
+MAX_FILE_BYTES = 50 * 2**20
+#: The largest YAML file (recipe, cell profile, materials, scene), bytes.
+MAX_YAML_BYTES = 2**20
+#: At most this many printable characters of a bad CSV line are quoted in a message.
+QUOTE_CHARS = 40
+#: At most this many problems are listed in one error (then how many more there are).
+MAX_PROBLEMS = 50
+#: At most this many points in one CSV file.
+MAX_CSV_POINTS = 1_000_000
+#: Folders a profile's ``data_dirs`` may not be, or be inside of.
+SYSTEM_DIRS = tuple(Path(p) for p in ("/proc", "/sys", "/dev", "/etc", "/boot", "/run", "/var"))
+#: The most cells a print's deposit map may have (the example: 0.56 million).
+MAX_MAP_CELLS = 16_000_000
+#: The most moves a print may take (the example: a few hundred).
+MAX_PRINT_MOVES = 200_000
+#: The most inner corners a side of a calibration chessboard (the examples: 9 x 6).
+MAX_BOARD_CORNERS = 100
+
+
+class FileRefused(OSError):
+    """A file the cell will not read: not a regular file, too large, binary, or outside the allowed folders.
+
+    An ``OSError`` (the file cannot be read), whose ``str`` is the reason, without the file's content.
+    """
+
+
+def read_text_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> str:
+    """The text of a regular file of at most ``limit`` bytes, UTF-8 without NUL bytes.
+
+    Raises ``FileNotFoundError`` (and the other ``OSError`` of opening it), :class:`FileRefused` for a special
+    file (checked on the opened descriptor, so a FIFO is never waited on), a file over ``limit`` or a binary
+    one, and ``UnicodeDecodeError`` for text that is not UTF-8.
+    """
+    if "\0" in str(path):
+        raise FileRefused("a path with a NUL character")
+    mode = os.stat(path)  # a socket or a device is refused before it is opened, a FIFO never waited on
+    if not stat.S_ISREG(mode.st_mode):
+        raise FileRefused(f"not a regular file ({_file_kind(mode.st_mode)})")
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    with os.fdopen(fd, "rb") as fh:
+        mode = os.fstat(fh.fileno())
+        if not stat.S_ISREG(mode.st_mode):
+            raise FileRefused(f"not a regular file ({_file_kind(mode.st_mode)})")
+        if mode.st_size > limit:
+            raise FileRefused(f"{mode.st_size} bytes, more than the {limit} a file may have")
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise FileRefused(f"more than the {limit} bytes a file may have")
+    if b"\0" in data:
+        raise FileRefused("a binary file, not text")
+    return data.decode("utf-8")
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return kind
+    return "a special file"
+
+
+def describe_read_error(exc: BaseException) -> str:
+    """Why a file cannot be read, in a few words, without its content."""
+    if isinstance(exc, FileNotFoundError):
+        return "no such file"
+    if isinstance(exc, FileRefused):
+        return f"refused: {exc}"
+    if isinstance(exc, UnicodeDecodeError):
+        return f"not UTF-8 text (byte {exc.start})"
+    if isinstance(exc, IsADirectoryError):
+        return "refused: not a regular file (a directory)"
+    if isinstance(exc, OSError):
+        return f"cannot read ({exc.strerror or type(exc).__name__})"
+    return f"cannot read ({type(exc).__name__})"
+
+
+def _quote(text: str, n: int = QUOTE_CHARS) -> str:
+    """At most ``n`` printable characters of ``text``, quoted."""
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    return repr(text if len(text) <= n else text[: n - 3] + "...")
+
+
+def is_inside(path: Path, root: Path) -> bool:
+    """Whether the resolved ``path`` is ``root`` or below it, through no hidden file or folder below it."""
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        return False
+    return not any(part.startswith(".") for part in rel.parts)
+
+
+def resolve_named_file(name: str, base: Path, roots: Sequence[Path]) -> Path:
+    """The file ``name`` (as a recipe or profile writes it, relative to the folder ``base``), resolved, when
+    it lies inside one of ``roots`` (see :func:`is_inside`); else :class:`FileRefused`."""
+    if not isinstance(name, str) or not name or "\0" in name:
+        raise FileRefused("not a file name")
+    try:
+        path = (base / name).resolve()
+    except (OSError, RuntimeError, ValueError) as exc:  # a symbolic link loop, a name too long
+        raise FileRefused(f"cannot be resolved ({type(exc).__name__})") from None
+    if not any(is_inside(path, root) for root in roots):
+        raise FileRefused("outside the folders a recipe may name files in")
+    return path
+
+
+def _roots_text(roots: Sequence[Path]) -> str:
+    return ", ".join(str(r) for r in roots)
+
+
+def _raise(problems: list[Problem]) -> None:
+    """Raise :class:`RecipeError` with ``problems`` (at most :data:`MAX_PROBLEMS`, each message cut to a
+    reasonable length), if there are any."""
+    if not problems:
+        return
+    shown = [
+        p if len(p.message) <= 300 else Problem(p.file, p.line, p.path, p.message[:297] + "...", p.column)
+        for p in problems[:MAX_PROBLEMS]
+    ]
+    if len(problems) > MAX_PROBLEMS:
+        shown.append(Problem(problems[0].file, None, "", f"and {len(problems) - MAX_PROBLEMS} more problems"))
+    raise RecipeError(shown)
 
 
 def _dotted(loc: tuple[object, ...]) -> str:
@@ -52,22 +210,33 @@ def load_model(path: str | Path, model: type[M]) -> M:
     return _load_with_lines(path, model)[0]
 
 
-def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
-    path = Path(path)
+def read_yaml(path: str | Path) -> tuple[object, dict]:
+    """A YAML file's data and lines (:func:`recipes.yaml_lines.load_yaml_with_lines`), read as
+    :func:`read_text_file` reads (at most :data:`MAX_YAML_BYTES`); raises :class:`RecipeError` naming the file
+    (and the line and column of a YAML problem), never quoting it."""
     name = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RecipeError([Problem(name, None, "", "no such file")]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RecipeError([Problem(name, None, "", f"cannot read ({exc})")]) from None
+        text = read_text_file(path, MAX_YAML_BYTES)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise RecipeError([Problem(name, None, "", describe_read_error(exc))]) from None
     try:
-        data, lines = load_yaml_with_lines(text, name)
+        return load_yaml_with_lines(text, name)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
-        msg = getattr(exc, "problem", None) or str(exc)
-        raise RecipeError([Problem(name, line, "", f"not valid YAML: {msg}")]) from None
+        column = mark.column + 1 if mark is not None else None
+        msg = getattr(exc, "problem", None)
+        if isinstance(exc, yaml.reader.ReaderError):
+            msg = f"a character YAML does not allow (#x{exc.character:x})" if isinstance(exc.character, int) else None
+        msg = "".join(c if c.isprintable() else "?" for c in str(msg))[:200] if msg else "malformed"
+        what = "YAML refused" if isinstance(exc, Refused) else "not valid YAML"
+        raise RecipeError([Problem(name, line, "", f"{what}: {msg}", column)]) from None
+
+
+def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
+    path = Path(path)
+    name = str(path)
+    data, lines = read_yaml(path)
     if not isinstance(data, dict):
         raise RecipeError([Problem(name, 1, "", f"expected a mapping at the top level, got {type(data).__name__}")])
     try:
@@ -86,7 +255,8 @@ def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
                     "with inspect: fibre or tape"
                 )
             problems.append(Problem(name, line_of(lines, loc), _dotted(loc), msg))
-        raise RecipeError(problems) from None
+        _raise(problems)
+        raise RecipeError([Problem(name, None, "", "invalid")]) from None  # pragma: no cover - errors() is never empty
 
 
 def load_materials(path: str | Path) -> list[Material]:
@@ -112,16 +282,106 @@ class LoadedRecipe:
 
 
 def load_profile(path: str | Path) -> CellProfile:
-    """A cell profile file, checked."""
-    return load_model(path, CellProfile)
+    """A cell profile file, checked: with its ``data_dirs`` and the files it names (see the module docstring)."""
+    path = Path(path)
+    profile, lines = _load_with_lines(path, CellProfile)
+    _raise(_check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
+    return profile
+
+
+def _problem(file: Path, lines: dict, loc: tuple, message: str) -> Problem:
+    """A problem at the field ``loc`` of ``file``, with its line and column."""
+    return Problem(str(file), line_of(lines, loc), _dotted(loc), message, column_of(lines, loc))
+
+
+def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[Problem]:
+    """Resolve and check the profile's ``data_dirs`` (kept in ``profile._data_roots``) and its calibration
+    file."""
+    problems: list[Problem] = []
+    base = path.resolve().parent
+    roots: list[Path] = []
+    for i, entry in enumerate(profile.data_dirs):
+        loc = ("data_dirs", i)
+        try:
+            d = (base / entry).resolve() if entry and "\0" not in entry else None
+        except (OSError, RuntimeError, ValueError):
+            d = None
+        if d is None or not d.is_dir():
+            problems.append(_problem(path, lines, loc, f"data_dirs entry {_quote(entry, 80)} is not a folder"))
+        elif d == Path(d.anchor) or any(d == s or s in d.parents for s in SYSTEM_DIRS):
+            problems.append(
+                _problem(path, lines, loc, f"data_dirs entry {_quote(entry, 80)}: refused, a system folder")
+            )
+        else:
+            roots.append(d)
+    profile._data_roots = roots
+    cam = profile.camera
+    if cam.calibration is not None:
+        loc = ("camera", "calibration")
+        allowed = [base, *roots, BUNDLED]
+        try:
+            file = resolve_named_file(cam.calibration, base, allowed)
+            if file.exists():
+                mode = os.stat(file).st_mode
+                if not stat.S_ISREG(mode):
+                    raise FileRefused(f"not a regular file ({_file_kind(mode)})")
+                if os.stat(file).st_size > MAX_FILE_BYTES:
+                    raise FileRefused(f"more than the {MAX_FILE_BYTES} bytes a file may have")
+        except OSError as exc:
+            problems.append(
+                _problem(
+                    path,
+                    lines,
+                    loc,
+                    f"calibration file {_quote(cam.calibration, 80)}: {describe_read_error(exc)}"
+                    + (f" (allowed: {_roots_text(allowed)})" if isinstance(exc, FileRefused) else ""),
+                )
+            )
+    return problems
+
+
+def _profile_costs(profile: CellProfile, path: Path, lines: dict) -> list[Problem]:
+    out = []
+    cam = profile.camera
+    if cam.width * cam.height > MAX_FRAME_PIXELS:
+        out.append(
+            _problem(
+                path,
+                lines,
+                ("camera", "width"),
+                f"a {cam.width} x {cam.height} camera: more than the {MAX_FRAME_PIXELS} pixels of the largest frame",
+            )
+        )
+    if max(profile.chessboard.pattern) > MAX_BOARD_CORNERS:
+        out.append(
+            _problem(
+                path,
+                lines,
+                ("chessboard", "pattern"),
+                f"{list(profile.chessboard.pattern)}: more than {MAX_BOARD_CORNERS} inner corners a side",
+            )
+        )
+    return out
 
 
 def load_recipe(path: str | Path) -> LoadedRecipe:
-    """A recipe and its cell profile; every problem of either, with lines, in one :class:`RecipeError`."""
+    """A recipe and its cell profile; every problem of either, with lines, in one :class:`RecipeError`.
+
+    The cell profile is found in the recipe's folder (or below) or the bundled examples; a print's toolpath
+    CSV in the recipe's folder, the profile's ``data_dirs`` or the bundled examples, and is read and checked
+    here (see the module docstring).
+    """
     path = Path(path)
     recipe, lines = _load_with_lines(path, Recipe)
-    profile_path = (path.parent / recipe.cell).resolve()
-    if not profile_path.is_file():
+    base = path.resolve().parent
+    try:
+        profile_path = resolve_named_file(recipe.cell, base, [base, BUNDLED])
+    except FileRefused as exc:
+        where = f"the recipe's folder and the bundled examples: {_roots_text([base, BUNDLED])}"
+        raise RecipeError(
+            [_problem(path, lines, ("cell",), f"cell profile {_quote(recipe.cell, 80)}: refused: {exc} ({where})")]
+        ) from None
+    if not profile_path.exists():  # a special file is refused by load_profile
         raise RecipeError(
             [Problem(str(path), line_of(lines, ("cell",)), "cell", f"cell profile {profile_path} not found")]
         )
@@ -130,9 +390,57 @@ def load_recipe(path: str | Path) -> LoadedRecipe:
         Problem(str(path), line_of(lines, loc), _dotted(loc), msg)
         for loc, msg in check_recipe_against_profile(recipe, profile)
     ]
-    if problems:
-        raise RecipeError(problems)
+    problems += _check_toolpaths(recipe, profile, path, lines)
+    _raise(problems)
     return LoadedRecipe(recipe, profile, path, profile_path)
+
+
+def _check_toolpaths(recipe: Recipe, profile: CellProfile, path: Path, lines: dict) -> list[Problem]:
+    """Resolve every print task's toolpath CSV (kept in ``toolpath._file``), read it, and size the print."""
+    problems: list[Problem] = []
+    base = path.resolve().parent
+    allowed = [base, *profile._data_roots, BUNDLED]
+    for i, task in enumerate(recipe.tasks):
+        if task.kind != "print":
+            continue
+        if task.toolpath.csv is not None:
+            loc = ("tasks", i, "toolpath", "csv")
+            try:
+                file = resolve_named_file(task.toolpath.csv, base, allowed)
+            except FileRefused as exc:
+                problems.append(
+                    _problem(
+                        path,
+                        lines,
+                        loc,
+                        f"toolpath file {_quote(task.toolpath.csv, 80)}: refused: {exc} "
+                        f"(the recipe's folder, the cell's data_dirs and the bundled examples: {_roots_text(allowed)})",
+                    )
+                )
+                continue
+            task.toolpath._file = file
+            task.toolpath._quote = is_inside(file, base) or is_inside(file, BUNDLED)
+            try:
+                polylines = toolpath_of(task, path)
+            except RecipeError as exc:
+                problems += [
+                    q if q.file != str(file) or q.line else _problem(path, lines, loc, f"{q.file}: {q.message}")
+                    for q in exc.problems
+                ]
+                continue
+        else:
+            polylines = [np.asarray(p, float) for p in task.toolpath.polylines or []]
+        length = sum(float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) for p in polylines)
+        if length / task.move_mm > MAX_PRINT_MOVES:
+            problems.append(
+                _problem(
+                    path,
+                    lines,
+                    ("tasks", i, "move_mm"),
+                    f"{length:.0f} mm of toolpath in moves of {task.move_mm:g} mm: more than {MAX_PRINT_MOVES} moves",
+                )
+            )
+    return problems
 
 
 def check_recipe_against_profile(recipe: Recipe, profile: CellProfile) -> list[tuple[tuple, str]]:
@@ -208,6 +516,17 @@ def _check_print_task(i: int, task: PrintTask, profile: CellProfile) -> list[tup
         out.append((("tasks", i), f"a print task needs a bed: in cell {profile.name!r}"))
     if profile.extruder is None:
         out.append((("tasks", i), f"a print task needs an extruder: in cell {profile.name!r}"))
+    if profile.bed is not None:
+        w, h = profile.bed.size
+        cells = math.ceil(w / task.map.cell_mm) * math.ceil(h / task.map.cell_mm)
+        if cells > MAX_MAP_CELLS:
+            out.append(
+                (
+                    ("tasks", i, "map", "cell_mm"),
+                    f"cells of {task.map.cell_mm:g} mm over the {w:g} x {h:g} mm bed: {cells} cells, more than "
+                    f"{MAX_MAP_CELLS}",
+                )
+            )
     if task.toolpath.polylines is not None and profile.bed is not None:
         w, h = profile.bed.size
         for j, line in enumerate(task.toolpath.polylines):
@@ -220,7 +539,7 @@ def _check_print_task(i: int, task: PrintTask, profile: CellProfile) -> list[tup
     return out
 
 
-def read_points_csv(path: str | Path, polylines: bool = False) -> list[np.ndarray]:
+def read_points_csv(path: str | Path, polylines: bool = False, quote: bool = True) -> list[np.ndarray]:
     """Points ``x, y, z`` in mm from a CSV file, as polylines (N >= 2, 3) in file order.
 
     With ``polylines`` the file starts with the header ``polyline,x,y,z`` and each row's first column names
@@ -229,43 +548,58 @@ def read_points_csv(path: str | Path, polylines: bool = False) -> list[np.ndarra
     ``#`` are skipped.
 
     Raises :class:`RecipeError` naming the file and line of every problem (a polyline's number of points is
-    checked only when none of its rows was refused), and ``OSError`` or ``UnicodeDecodeError`` when the file
-    cannot be read.
+    checked only when none of its rows was refused; at most :data:`MAX_PROBLEMS` are listed), quoting a bad
+    line (at most :data:`QUOTE_CHARS` printable characters of it) only with ``quote``; and ``OSError`` or
+    ``UnicodeDecodeError`` when the file cannot be read (:func:`read_text_file`: a special, binary or too
+    large file is a :class:`FileRefused`).
     """
     name = str(path)
-    text = Path(path).read_text(encoding="utf-8")
+    text = read_text_file(path, MAX_FILE_BYTES)
     problems: list[Problem] = []
     lines: dict[str, list[list[float]]] = {}
     refused: set[str] = set()
     header: list[str] | None = None
+    count = 0
     for n, line in enumerate(text.splitlines(), 1):
-        row = next(csv.reader([line]), [])
-        if not line.strip() or line.lstrip().startswith("#") or all(not c.strip() for c in row):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            row = next(csv.reader([line]), [])
+        except csv.Error:
+            row = None
+        if row is not None and all(not c.strip() for c in row):
             continue
         if polylines and header is None:
+            if row is None or [h.strip().lower() for h in row] != ["polyline", "x", "y", "z"]:
+                got = f", got {_quote(line)}" if quote else " (the line is not quoted: the file is not the recipe's)"
+                raise RecipeError([Problem(name, n, "", f"expected the header polyline,x,y,z{got}")])
             header = row
-            if [h.strip().lower() for h in header] != ["polyline", "x", "y", "z"]:
-                raise RecipeError([Problem(name, n, "", f"expected the header polyline,x,y,z, got {header}")])
+            continue
+        if row is None:
+            problems.append(Problem(name, n, "", "not a CSV line"))
+            refused.add("")
             continue
         key, cells = (row[0].strip(), row[1:]) if polylines else ("", row)
         if not polylines and header is None and not lines and not _numbers(cells):
             header = row  # the first line may name the columns
             continue
-        problem = _row_problem(line.strip(), row, cells, polylines)
+        problem = _row_problem(line.strip(), row, cells, polylines, quote)
         if problem is None:
             lines.setdefault(key, []).append([float(c) for c in cells])
+            count += 1
+            if count > MAX_CSV_POINTS:
+                raise RecipeError([Problem(name, n, "", f"more than {MAX_CSV_POINTS} points")])
         else:
             problems.append(Problem(name, n, "", problem))
             refused.add(key)
     if polylines and header is None:
-        raise RecipeError([Problem(name, 1, "", "expected the header polyline,x,y,z, got None")])
+        raise RecipeError([Problem(name, 1, "", "expected the header polyline,x,y,z, got nothing")])
     for key, pts in lines.items():
         if key not in refused and len(pts) < 2:
-            problems.append(Problem(name, None, "", _too_few(key, len(pts), polylines)))
+            problems.append(Problem(name, None, "", _too_few(key, len(pts), polylines, quote)))
     if not lines and not refused:
-        problems.append(Problem(name, None, "", "no points" if polylines else _too_few("", 0, polylines)))
-    if problems:
-        raise RecipeError(problems)
+        problems.append(Problem(name, None, "", "no points" if polylines else _too_few("", 0, polylines, quote)))
+    _raise(problems)
     return [np.array(p) for p in lines.values()]
 
 
@@ -277,45 +611,59 @@ def _numbers(cells: list[str]) -> bool:
     return True
 
 
-def _row_problem(line: str, row: list[str], cells: list[str], polylines: bool) -> str | None:
-    """What is wrong with a row of :func:`read_points_csv` (``line`` its text, ``cells`` its x, y, z), or None."""
+def _row_problem(line: str, row: list[str], cells: list[str], polylines: bool, quote: bool = True) -> str | None:
+    """What is wrong with a row of :func:`read_points_csv` (``line`` its text, ``cells`` its x, y, z), or None;
+    the line is quoted (:func:`_quote`) only with ``quote``."""
+    got = f", got {_quote(line)}" if quote else ""
     if polylines and len(row) != 4:
         return f"expected 4 columns, got {len(row)}"
     if not _numbers(cells):
-        return f"x, y, z must be numbers, got {cells}" if polylines else f"expected x,y,z numbers in mm, got {line!r}"
+        return f"x, y, z must be numbers{got}" if polylines else f"expected x,y,z numbers in mm{got}"
     finite = np.all(np.isfinite([float(c) for c in cells]))
     if polylines and not finite:
         return "x, y, z must be finite"
     if len(cells) != 3 or not finite:
-        return f"expected three finite numbers x,y,z, got {line!r}"
+        return f"expected three finite numbers x,y,z{got}"
     return None
 
 
-def _too_few(key: str, n: int, polylines: bool) -> str:
+def _too_few(key: str, n: int, polylines: bool, quote: bool = True) -> str:
     if polylines:
-        return f"polyline {key!r} has {n} point; 2 or more needed"
+        return f"polyline {_quote(key) if quote else 'of the file'} has {n} point; 2 or more needed"
     return f"a path needs at least two x,y,z points, found {n}"
 
 
-def read_toolpath_csv(path: str | Path) -> list[np.ndarray]:
+def read_toolpath_csv(path: str | Path, quote: bool = True) -> list[np.ndarray]:
     """Polylines from a CSV file with the header ``polyline,x,y,z`` (mm, bed frame), points in file order
     (:func:`read_points_csv`).
 
     Raises :class:`RecipeError` naming the file and line of every problem.
     """
     try:
-        return read_points_csv(path, polylines=True)
-    except FileNotFoundError:
-        raise RecipeError([Problem(str(path), None, "", "no such file")]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RecipeError([Problem(str(path), None, "", f"cannot read: {exc}")]) from None
+        return read_points_csv(path, polylines=True, quote=quote)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise RecipeError([Problem(str(path), None, "", describe_read_error(exc))]) from None
 
 
 def toolpath_of(task: PrintTask, recipe_path: str | Path) -> list[np.ndarray]:
-    """The task's polylines (N, 3) in the bed frame, mm: inline, or read from its CSV file."""
+    """The task's polylines (N, 3) in the bed frame, mm: inline, or read from its CSV file.
+
+    The CSV file is the one :func:`load_recipe` resolved and checked; for a task that did not come from it,
+    the file is resolved relative to the recipe as the loader would (its folder or the bundled examples).
+    """
     if task.toolpath.polylines is not None:
         return [np.array(line, float) for line in task.toolpath.polylines]
-    return read_toolpath_csv(Path(recipe_path).parent / task.toolpath.csv)
+    file, quote = task.toolpath._file, task.toolpath._quote
+    if file is None:
+        base = Path(recipe_path).resolve().parent
+        try:
+            file = resolve_named_file(task.toolpath.csv, base, [base, BUNDLED])
+        except FileRefused as exc:
+            raise RecipeError(
+                [Problem(str(recipe_path), None, "toolpath.csv", f"{_quote(str(task.toolpath.csv), 80)}: {exc}")]
+            ) from None
+        quote = True
+    return read_toolpath_csv(file, quote=quote)
 
 
 def _check_inspect_task(i: int, task, profile: CellProfile) -> list[tuple[tuple, str]]:
@@ -327,6 +675,16 @@ def _check_inspect_task(i: int, task, profile: CellProfile) -> list[tuple[tuple,
             (("tasks", i, "tool"), f"tool {task.tool!r} is not a tool of cell {profile.name!r}: {sorted(tools)}")
         )
     if task.inspect == "fibre":
+        lo_s, hi_s = task.space.min, task.space.max
+        nodes = grid_nodes(hi_s[0] - lo_s[0], hi_s[1] - lo_s[1], task.element_mm)
+        if nodes > MAX_MESH_NODES:
+            out.append(
+                (
+                    ("tasks", i, "element_mm"),
+                    f"elements of {task.element_mm:g} mm over the space: {nodes:.3g} mesh nodes, more than "
+                    f"{MAX_MESH_NODES}",
+                )
+            )
         cam = profile.camera
         if cam.mounting == "eye_in_hand":
             if not task.views:
@@ -342,6 +700,18 @@ def _check_inspect_task(i: int, task, profile: CellProfile) -> list[tuple[tuple,
         out.append((("tasks", i), f"a tape inspection needs a profiler in cell {profile.name!r}"))
     elif task.tool in tools and profile.profiler.tool != task.tool:
         out.append((("tasks", i, "tool"), f"the profiler is on tool {profile.profiler.tool!r}, not {task.tool!r}"))
+    if profile.profiler is not None:
+        pts = np.asarray(task.path, float)
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        points = length / task.speed_mm_s * profile.profiler.rate_hz * profile.profiler.points
+        if not points <= MAX_RECORDING_POINTS:
+            out.append(
+                (
+                    ("tasks", i, "speed_mm_s"),
+                    f"{length:.0f} mm at {task.speed_mm_s:g} mm/s, {profile.profiler.rate_hz:g} profiles a second of "
+                    f"{profile.profiler.points} points: {points:.3g} points, more than {MAX_RECORDING_POINTS}",
+                )
+            )
     for j, q in enumerate(task.path):
         above = (q[0], q[1], q[2] + task.standoff_mm)
         if not all(a <= v <= b for v, a, b in zip(above, lo, hi, strict=True)):

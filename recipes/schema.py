@@ -2,11 +2,17 @@
 
 Lengths in mm. Every model forbids unknown keys, so a misspelt field is an error, not a silent default.
 Every yes/no field is a ``StrictBool``: only YAML's ``true`` / ``false`` (the loader keeps ``on``, ``off``,
-``yes`` and ``no`` as strings, and pydantic's lax mode would take them, or ``1``, as booleans).
+``yes`` and ``no`` as strings, and pydantic's lax mode would take them, or ``1``, as booleans). Every number
+is finite (``allow_inf_nan=False``: not ``.inf``, ``nan`` or ``"1e400"``).
+
+Files a recipe or a cell profile names (``cell``, ``toolpath.csv``, ``camera.calibration``) are paths
+relative to the file that names them, and the loader (:mod:`recipes.loader`) reads them only inside that
+file's folder (and below), the profile's ``data_dirs``, or the bundled examples (``recipes/``).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
@@ -16,6 +22,7 @@ from pydantic import (
     Field,
     PositiveFloat,
     PositiveInt,
+    PrivateAttr,
     StrictBool,
     Tag,
     field_validator,
@@ -32,7 +39,7 @@ MaterialName = Annotated[
 class MaterialSpec(BaseModel):
     """A rectangular material of the dictionary."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     size: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(
         description="Length, width and thickness in mm (length is the longer side of the top face)."
@@ -50,7 +57,7 @@ class MaterialSpec(BaseModel):
 class MaterialsBlock(BaseModel):
     """A file's ``materials:`` block: the material dictionary by name. Other top-level keys are ignored."""
 
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
     materials: dict[MaterialName, MaterialSpec] = Field(
         description="The material dictionary: name -> size and tolerance."
@@ -78,7 +85,7 @@ Vec3 = Annotated[tuple[float, float, float], Field(description="[x, y, z] in mm"
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class RobotSpec(_Strict):
@@ -150,7 +157,8 @@ class CameraSpec(_Strict):
     T_base_cam: Pose6 | None = Field(None, description="fixed: the camera's calibrated pose in the base frame, mm/deg")
     calibration: str | None = Field(
         None,
-        description="Calibration file (JSON from calibration) to use instead of T_tcp_cam; relative to the profile",
+        description="Calibration file (JSON from calibration) to use instead of T_tcp_cam; relative to the "
+        "profile, inside the profile's folder or its data_dirs",
     )
 
     @model_validator(mode="after")
@@ -278,6 +286,15 @@ class CellProfile(_Strict):
     bed: BedSpec | None = Field(None, description="The print bed (cells that print)")
     extruder: ExtruderSpec | None = Field(None, description="The extruder board (cells that print)")
     profiler: ProfilerSpec | None = Field(None, description="A laser line profiler (cells that inspect tape)")
+    data_dirs: list[str] = Field(
+        default_factory=list,
+        max_length=16,
+        description="Folders (relative to the profile, or absolute) whose files recipes and this profile may name "
+        "(toolpath CSVs, calibration files) besides those in their own folder; not /, /etc, /proc, /sys, /dev, "
+        "/boot, /run or /var",
+    )
+    #: the data_dirs resolved and checked by the loader (recipes.loader.load_profile)
+    _data_roots: list[Path] = PrivateAttr(default_factory=list)
 
     @model_validator(mode="after")
     def _references(self) -> CellProfile:
@@ -350,8 +367,14 @@ class ToolpathSpec(_Strict):
         None, description="Polylines, each a list of [x, y, z] points in the bed frame, mm, printed in order"
     )
     csv: str | None = Field(
-        None, description="CSV file (relative to the recipe) with a header polyline,x,y,z: points in order, mm"
+        None,
+        description="CSV file (relative to the recipe, inside its folder or the cell profile's data_dirs) with a "
+        "header polyline,x,y,z: points in order, mm",
     )
+    #: the CSV file resolved and checked by the loader (recipes.loader.load_recipe), and whether a bad line of
+    #: it may be quoted in a message (a file of the recipe's own folder or of the bundled examples)
+    _file: Path | None = PrivateAttr(None)
+    _quote: bool = PrivateAttr(False)
 
     @model_validator(mode="after")
     def _one(self) -> ToolpathSpec:
@@ -536,7 +559,10 @@ class Recipe(_Strict):
     """What the cell makes: the materials, and the tasks in order."""
 
     name: str = Field(description="Name of the recipe")
-    cell: str = Field(description="Path of the cell profile this recipe is written for (relative to the recipe)")
+    cell: str = Field(
+        description="Path of the cell profile this recipe is written for (relative to the recipe, inside its "
+        "folder, or one of the bundled cells/)"
+    )
     materials: dict[MaterialName, MaterialSpec] = Field(
         default_factory=dict, description="The material dictionary (pick and place)"
     )

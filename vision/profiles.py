@@ -25,7 +25,9 @@ and optionally, stored beside them:
 =================  =====================  =========================================================
 
 Other keys are kept in :attr:`ProfileRecording.extra` and written back unchanged. ``N >= 1`` and
-``P >= 1``; infinite values are refused (NaN means "nothing seen"). Arrays are read as float64.
+``P >= 1``; infinite values are refused (NaN means "nothing seen"). Arrays are read as float64. A file
+holds at most :data:`MAX_RECORDING_POINTS` points (``N * P``); the arrays' shapes are checked against
+each other from their headers before any is inflated (:func:`vision.frame.read_npz`).
 
 >>> import numpy as np
 >>> [(s.start, s.stop) for s in windows(np.arange(450) / 100.0)]  # 4.5 s at 100 Hz: a 0.5 s tail joins
@@ -44,10 +46,15 @@ from typing import Any
 import numpy as np
 
 from vision.errors import FileContractError, VisionError
-from vision.frame import read_npz, write_npz
+from vision.frame import Header, read_npz, write_npz
 
 REQUIRED_KEYS = ("t", "points")
 OPTIONAL_KEYS = ("xz", "T_base_sensor")
+#: The most profile points (``N * P``) a recording file may hold: 12 500 profiles of 1280 points, two minutes
+#: at 100 Hz (as float64: 384 MB of points).
+MAX_RECORDING_POINTS = 16_000_000
+#: The most profiles (``N``) a recording file may hold.
+MAX_RECORDING_PROFILES = 4_000_000
 #: how far (s) a timestamp may fall short of a window boundary and still count as on it (float rounding)
 BOUNDARY_TOLERANCE_S = 1e-6
 
@@ -148,7 +155,21 @@ class ProfileRecording:
     def load(cls, path: str | os.PathLike[str]) -> ProfileRecording:
         """Read and check a recording; any deviation from the contract raises :class:`ProfileFileError`."""
         name = str(path)
-        arrays = read_npz(path, ProfileFileError, "profile recording", REQUIRED_KEYS)
+        arrays = read_npz(
+            path,
+            ProfileFileError,
+            "profile recording",
+            REQUIRED_KEYS,
+            max_elements={
+                "t": MAX_RECORDING_PROFILES,
+                "points": 3 * MAX_RECORDING_POINTS,
+                "xz": 2 * MAX_RECORDING_POINTS,
+                "T_base_sensor": 16 * MAX_RECORDING_PROFILES,
+            },
+            default_max_elements=3 * MAX_RECORDING_POINTS,
+            check_headers=_recording_headers,
+            max_bytes=2**30 + 2**29,
+        )
         try:
             return cls(
                 t=arrays["t"],
@@ -159,6 +180,26 @@ class ProfileRecording:
             )
         except ProfileFileError as exc:
             raise ProfileFileError(str(exc), name) from None
+
+
+def _recording_headers(headers: dict[str, Header]) -> str | None:
+    """What is wrong with a recording file's array shapes, from their headers (before they are inflated), in
+    the words of :func:`validate_recording`."""
+    t_shape, t_dtype = headers["t"]
+    if len(t_shape) != 1:
+        return f"t must be float64 of shape (N,), got {t_dtype} of shape {t_shape}"
+    (n,) = t_shape
+    shape = headers["points"][0]
+    if len(shape) != 3 or shape[0] != n or shape[2] != 3 or shape[1] < 1:
+        return f"points must be float of shape ({n}, P, 3) to match t, got shape {shape}"
+    if n * shape[1] > MAX_RECORDING_POINTS:
+        return f"points holds {n} x {shape[1]} points: more than {MAX_RECORDING_POINTS}"
+    p = shape[1]
+    if "xz" in headers and headers["xz"][0] != (n, p, 2):
+        return f"xz must be float of shape ({n}, {p}, 2) to match points, got shape {headers['xz'][0]}"
+    if "T_base_sensor" in headers and headers["T_base_sensor"][0] != (n, 4, 4):
+        return f"T_base_sensor must be float of shape ({n}, 4, 4), got shape {headers['T_base_sensor'][0]}"
+    return None
 
 
 def validate_recording(t, points, xz=None, T_base_sensor=None):

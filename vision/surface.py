@@ -19,6 +19,19 @@ import numpy as np
 from vision.errors import VisionError
 from vision.poses import transform_points
 
+#: The most grid nodes a surface mesh may have (about as many elements): refused before anything is allocated.
+MAX_MESH_NODES = 4_000_000
+
+
+def grid_nodes(width_mm: float, height_mm: float, element_mm: float) -> float:
+    """How many nodes a mesh of ``element_mm`` over ``width_mm`` x ``height_mm`` has (a float: ``inf`` when it
+    does not fit one; compare it with :data:`MAX_MESH_NODES`)."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        nx = np.ceil(max(float(width_mm), 0.0) / float(element_mm) - 1e-9)
+        ny = np.ceil(max(float(height_mm), 0.0) / float(element_mm) - 1e-9)
+        n = (max(nx, 1.0) + 1.0) * (max(ny, 1.0) + 1.0)
+    return float(n) if np.isfinite(n) else float("inf")
+
 
 @dataclass
 class SurfaceMesh:
@@ -112,6 +125,12 @@ def surface_mesh(
     """
     pts, (x0, y0, x1, y1) = _space_of_interest(points, element_mm, box, min_points)
     e = float(element_mm)
+    nodes_needed = grid_nodes(x1 - x0, y1 - y0, e)
+    if nodes_needed > MAX_MESH_NODES:
+        raise VisionError(
+            f"surface_mesh: elements of {e:g} mm over {float(x1 - x0):.6g} x {float(y1 - y0):.6g} mm would make "
+            f"{nodes_needed:.3g} nodes, more than {MAX_MESH_NODES}: give a larger element size or a smaller space"
+        )
     nx = max(1, int(np.ceil((x1 - x0) / e - 1e-9)))
     ny = max(1, int(np.ceil((y1 - y0) / e - 1e-9)))
     k, dx, dy, zk = _trimmed_node_points(pts, x0, y0, e, nx, ny, trim_sigma)
@@ -133,10 +152,12 @@ def _space_of_interest(points, element_mm: float, box: tuple | None, min_points:
     """The finite points (N, 3) in ``box`` and the grid's xy extent ``(x0, y0, x1, y1)``, mm; checks the sizes."""
     pts = np.asarray(points, float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if element_mm <= 0:
-        raise VisionError(f"surface_mesh: element_mm must be > 0, got {element_mm}")
+    if not np.isfinite(element_mm) or element_mm <= 0:
+        raise VisionError(f"surface_mesh: element_mm must be a finite number > 0, got {element_mm}")
     if box is not None:
         lo, hi = np.asarray(box[0], float), np.asarray(box[1], float)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise VisionError("surface_mesh: the space of interest must be finite")
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
         x0, y0, x1, y1 = lo[0], lo[1], hi[0], hi[1]
     elif len(pts):

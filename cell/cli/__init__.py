@@ -18,7 +18,7 @@ from cell.cli import camera, inspect, recipes, robot, runs, sim
 from cell.cli._common import Parser, UsageError
 from vision.errors import CellError
 
-__all__ = ["UsageError", "build_parser", "main"]
+__all__ = ["UsageError", "build_parser", "main", "one_line"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def one_line(text: str) -> str:
+    """``text`` as one printable line: its lines joined with ``"; "``, other control characters as ``?``."""
+    parts = (part.strip() for part in text.splitlines())  # every line break Python knows, \r and \u2028 too
+    return "".join(c if c.isprintable() else "?" for c in "; ".join(p for p in parts if p))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``cell`` command line; returns the exit status."""
     parser = build_parser()
@@ -45,8 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return int(args.func(args))
     except CellError as exc:
-        msg = str(exc).strip().replace("\n", "; ")
-        print(f"{type(exc).__name__}: {msg}", file=sys.stderr)
+        print(f"{type(exc).__name__}: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except SystemExit as exc:  # --help
         return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else 2

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cell.cli._common import Parser, UsageError, pose_arg
+from cell.cli._common import Parser, UsageError, number, pose_arg, print_json
 
 
 def register(sub) -> None:
@@ -22,7 +21,7 @@ def register(sub) -> None:
     ci.set_defaults(func=_cmd_camera_info)
     cr = csub.add_parser("record", help="record a live camera to a .db3 recording")
     cr.add_argument("output", help="recording to write (.db3)")
-    cr.add_argument("--seconds", type=float, required=True, help="how long to record")
+    cr.add_argument("--seconds", type=number(0, 86400, above=True), required=True, help="how long to record")
     cr.add_argument("--serial", help="the camera (default: the only one attached)")
     ce = csub.add_parser("export", help="write every frame of a recording as a frame file (.npz) for cell detect")
     ce.add_argument("recording", help="the recording (.db3 or .bag)")
@@ -33,10 +32,11 @@ def register(sub) -> None:
         metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
         help="pose T_base_cam of the (fixed) camera, mm and degrees (default: identity)",
     )
+    side, fps = number(1, 8192, integer=True), number(1, 1000, integer=True)
     for c, default in ((cr, "1280x720 at 30 fps"), (ce, "the recording's")):
-        c.add_argument("--width", type=int, help=f"stream width (default {default})")
-        c.add_argument("--height", type=int, help="stream height")
-        c.add_argument("--fps", type=int, help="frames per second")
+        c.add_argument("--width", type=side, help=f"stream width (default {default})")
+        c.add_argument("--height", type=side, help="stream height")
+        c.add_argument("--fps", type=fps, help="frames per second")
     cr.set_defaults(func=_cmd_camera_record)
     ce.set_defaults(func=_cmd_camera_export)
 
@@ -54,11 +54,11 @@ def _cmd_camera_info(args: argparse.Namespace) -> int:
 
     if args.recording:
         if not Path(args.recording).is_file():
-            raise UsageError(f"{args.recording}: no such recording")
-        print(json.dumps({"recording": args.recording, "profiles": recording_streams(args.recording)}))
+            raise UsageError(f"{args.recording}: no such recording (or not a regular file)")
+        print_json({"recording": args.recording, "profiles": recording_streams(args.recording)})
         return 0
     cams = list_cameras()
-    print(json.dumps({"cameras": cams}))
+    print_json({"cameras": cams})
     if not cams:
         print("no RealSense camera attached", file=sys.stderr)
     return 0
@@ -81,11 +81,12 @@ def _cmd_camera_record(args: argparse.Namespace) -> int:
     finally:
         writer.close()
         cam.close()
-    print(json.dumps({"recording": str(args.output), "frames": writer.count, "serial": cam.serial}))
+    print_json({"recording": str(args.output), "frames": writer.count, "serial": cam.serial})
     return 0
 
 
 def _cmd_camera_export(args: argparse.Namespace) -> int:
+    from drivers.errors import DeviceError
     from drivers.realsense import RealSenseCamera
 
     T = pose_arg(args.camera_pose, "--camera-pose") if args.camera_pose else np.eye(4)
@@ -93,17 +94,22 @@ def _cmd_camera_export(args: argparse.Namespace) -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise UsageError(f"{out}: {exc}") from None
+        raise UsageError(f"{out}: {exc.strerror or exc}") from None
     cam = RealSenseCamera(recording=args.recording, settings=_camera_settings(args))
     cam.connect()
     n, first = 0, None
     try:
         for frame in cam.frames():
             frame.T_base_cam = T
-            path = frame.save(out / f"frame_{frame.frame_number or n + 1:06d}.npz")
+            try:
+                path = frame.save(out / f"frame_{frame.frame_number or n + 1:06d}.npz")
+            except OSError as exc:
+                raise UsageError(f"{out}: cannot write frame {n + 1} ({exc.strerror or type(exc).__name__})") from None
             first = first or str(path)
             n += 1
+    except RuntimeError as exc:  # pyrealsense2 on a recording damaged past its start
+        raise DeviceError(f"recording {args.recording}: unreadable after {n} frames ({str(exc)[:120]})") from None
     finally:
         cam.close()
-    print(json.dumps({"frames": n, "outdir": str(out), "first": first}))
+    print_json({"frames": n, "outdir": str(out), "first": first})
     return 0

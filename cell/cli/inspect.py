@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cell.cli._common import Parser, UsageError
+from cell.cli._common import MAX_POSITION_MM, Parser, UsageError, number, print_json
+
+#: At most this many frame files in one ``inspect fibre``.
+MAX_FRAMES = 64
 
 
 def register(sub) -> None:
@@ -18,23 +20,34 @@ def register(sub) -> None:
     isub = ins.add_subparsers(dest="inspect_command", parser_class=Parser, metavar="WHAT", required=True)
     fi = isub.add_parser("fibre", help="fibre orientation per surface element from frame files (.npz)")
     fi.add_argument("frames", nargs="+", help="frame files (each with its T_base_cam), from one or more views")
-    fi.add_argument("--element-mm", type=float, default=10.0, help="element size of the surface mesh, mm")
+    fi.add_argument(
+        "--element-mm",
+        type=number(0, 1000, above=True),
+        default=10.0,
+        help="element size of the surface mesh, mm (0 .. 1000; the mesh may have at most a few million elements)",
+    )
     fi.add_argument(
         "--space",
-        type=float,
+        type=number(-MAX_POSITION_MM, MAX_POSITION_MM),
         nargs=6,
         metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
         help="the space of interest in the base frame, mm (default: every point)",
     )
-    fi.add_argument("--good-deg", type=float, default=45.0, help="view angle up to which an element is good")
-    fi.add_argument("--acceptable-deg", type=float, default=65.0, help="... acceptable (else not evaluated)")
+    angle = number(0, 90, above=True)
+    fi.add_argument("--good-deg", type=angle, default=45.0, help="view angle up to which an element is good")
+    fi.add_argument("--acceptable-deg", type=angle, default=65.0, help="... acceptable (else not evaluated)")
     fi.add_argument("-o", "--output", required=True, help="folder for the CSV, JSON, VTK, Abaqus and overlays")
     fi.add_argument("--json", action="store_true", help="print the elements as JSON")
     fi.set_defaults(func=_cmd_inspect_fibre)
     ti = isub.add_parser("tape", help="tape geometry from a laser profile recording (.npz)")
     ti.add_argument("profiles", help="recording: t (N,) s and points (N, P, 3) mm in the base frame")
     ti.add_argument("--path", help="the planned centreline, x,y,z rows in mm (default: the tape's own line)")
-    ti.add_argument("--window-s", type=float, default=2.0, help="analysis window, seconds (the paper: 2)")
+    ti.add_argument(
+        "--window-s",
+        type=number(0, 86400, above=True),
+        default=2.0,
+        help="analysis window, seconds (the paper: 2)",
+    )
     ti.add_argument("--json", action="store_true", help="print the windows as JSON")
     ti.set_defaults(func=_cmd_inspect_tape)
 
@@ -42,9 +55,10 @@ def register(sub) -> None:
 def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
     from vision.fibre_export import export, inspect_frames, require_depth
     from vision.frame import Frame
+    from vision.surface import MAX_MESH_NODES, grid_nodes
 
-    frames = [Frame.load(f) for f in args.frames]
-    require_depth(frames, args.frames)
+    if len(args.frames) > MAX_FRAMES:
+        raise UsageError(f"{len(args.frames)} frame files: at most {MAX_FRAMES} at once")
     space = None
     if args.space is not None:
         space = np.array(args.space[:3]), np.array(args.space[3:])
@@ -54,6 +68,14 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
         raise UsageError(f"--element-mm {args.element_mm}: give a size in mm, above 0")
     if not 0 < args.good_deg <= args.acceptable_deg < 90:
         raise UsageError("--good-deg and --acceptable-deg: need 0 < good <= acceptable < 90")
+    if space is not None:
+        nodes = grid_nodes(*(space[1] - space[0])[:2], args.element_mm)
+        if nodes > MAX_MESH_NODES:
+            raise UsageError(
+                f"--element-mm {args.element_mm:g} over --space: {nodes:.3g} mesh nodes, more than {MAX_MESH_NODES}"
+            )
+    frames = [Frame.load(f) for f in args.frames]
+    require_depth(frames, args.frames)
     t0 = time.perf_counter()
     result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg)
     seconds = time.perf_counter() - t0
@@ -63,7 +85,7 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UsageError(f"-o {out}: {exc}") from None
     if args.json:
-        print(json.dumps(result.to_json()))
+        print_json(result.to_json())
     else:
         ev = result.evaluated
         systems = np.bincount([r.n_systems for r in ev], minlength=4) if ev else np.zeros(4, int)
@@ -78,12 +100,12 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
 def _planned_path(name: str) -> np.ndarray:
     """``--path``: the planned centreline from its CSV file (:func:`recipes.loader.read_points_csv`)."""
     from recipes.errors import RecipeError
-    from recipes.loader import read_points_csv
+    from recipes.loader import describe_read_error, read_points_csv
 
     try:
-        (path,) = read_points_csv(name)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"--path {name}: {getattr(exc, 'strerror', None) or exc}") from None
+        (path,) = read_points_csv(name, quote=False)  # the file's lines are never shown
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UsageError(f"--path {name}: {describe_read_error(exc)}") from None
     except RecipeError as exc:
         raise UsageError(str(exc)) from None
     return path
@@ -93,13 +115,13 @@ def _cmd_inspect_tape(args: argparse.Namespace) -> int:
     from vision.profiles import ProfileRecording
     from vision.tape import analyse_recording
 
-    rec = ProfileRecording.load(args.profiles)
-    path = _planned_path(args.path) if args.path else None
     if args.window_s <= 0:
         raise UsageError(f"--window-s {args.window_s}: give a positive number of seconds")
+    rec = ProfileRecording.load(args.profiles)
+    path = _planned_path(args.path) if args.path else None
     doc = analyse_recording(rec, path, args.window_s).to_json()
     if args.json:
-        print(json.dumps(doc))
+        print_json(doc)
         return 0
     for w in doc["windows"]:
         defects = ", ".join(f"{d['kind']} at ({d['x']}, {d['y']})" for d in w["defects"]) or "none"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 
@@ -49,9 +48,10 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
+    from cell.runs import json_text
     from recipes.schema import CellProfile, Recipe
 
-    print(json.dumps({"recipe": Recipe.model_json_schema(), "cell_profile": CellProfile.model_json_schema()}, indent=1))
+    print(json_text({"recipe": Recipe.model_json_schema(), "cell_profile": CellProfile.model_json_schema()}, indent=1))
     return 0
 
 

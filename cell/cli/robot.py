@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
 
-from cell.cli._common import Parser, UsageError, confirm, pose_arg, pose_json, speed_scale
+from cell.cli._common import Parser, UsageError, confirm, number, pose_arg, pose_json, print_json, speed_scale
 from vision.errors import CellError
 
 
@@ -25,7 +24,9 @@ def register(sub) -> None:
         c.add_argument("url", help="abb://HOST[:PORT] or ur://HOST")
         if name == "move":
             c.add_argument("pose", nargs=6, metavar="X Y Z ROLL PITCH YAW", help="TCP target, mm and degrees")
-            c.add_argument("--speed-mm-s", type=float, default=50.0, help="TCP speed (default 50 mm/s)")
+            c.add_argument(
+                "--speed-mm-s", type=number(0, 10000, above=True), default=50.0, help="TCP speed (default 50 mm/s)"
+            )
             c.add_argument("--speed-scale", type=speed_scale, default=1.0, help="scale every speed by 0-1")
             c.add_argument("--yes", action="store_true", help="do not ask for confirmation")
         c.add_argument("--cell", help="cell profile: its workspace, speed limit and tools are checked")
@@ -86,7 +87,7 @@ def _cmd_robot_ping(args: argparse.Namespace) -> int:
         out["pose"] = pose_json(robot.tcp_pose())
     finally:
         robot.close()
-    print(json.dumps(out))
+    print_json(out)
     return 0
 
 
@@ -96,7 +97,7 @@ def _cmd_robot_pose(args: argparse.Namespace) -> int:
         T = robot.tcp_pose()
     finally:
         robot.close()
-    print(json.dumps(pose_json(T)))
+    print_json(pose_json(T))
     return 0
 
 
@@ -117,7 +118,7 @@ def _cmd_robot_move(args: argparse.Namespace) -> int:
         T = robot.tcp_pose()
     finally:
         robot.close()
-    print(json.dumps(pose_json(T)))
+    print_json(pose_json(T))
     return 0
 
 
@@ -136,5 +137,5 @@ def _cmd_robot_unlock(args: argparse.Namespace) -> int:
         out = {"robot": str(url), "unlocked": True, "status": robot.status()}
     finally:
         robot.close()
-    print(json.dumps(out))
+    print_json(out)
     return 0

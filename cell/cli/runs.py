@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-from cell.cli._common import UsageError, confirm, speed_scale, time_scale
+from cell.cli._common import (
+    UsageError,
+    confirm,
+    print_json,
+    runs_folder,
+    seed_arg,
+    short_text,
+    speed_scale,
+    time_scale,
+)
 
 
 def register(sub) -> None:
@@ -14,15 +22,16 @@ def register(sub) -> None:
     r = sub.add_parser("run", help="run a recipe (--sim: a dry run against the simulated cell)")
     r.add_argument("recipe", help="recipe YAML file")
     r.add_argument("--sim", action="store_true", help="run against the simulated cell")
-    r.add_argument("--seed", type=int, default=0, help="seed of the simulated world and noise")
+    r.add_argument("--seed", type=seed_arg, default=0, help="seed of the simulated world and noise (0 .. 2**32 - 1)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON (last line on stdout)")
     r.add_argument(
         "--fault",
         action="append",
+        type=short_text(100),
         metavar="NAME[=VALUE][@N]",
         help="inject a fault into the sim: missed_detection, no_grip, drop_part, robot_disconnect",
     )
-    r.add_argument("--runs", default="runs", help="folder for run folders (default runs/)")
+    r.add_argument("--runs", type=runs_folder, default="runs", help="folder for run folders (default runs/)")
     r.add_argument(
         "--frames",
         choices=["all", "decisions", "none"],
@@ -120,7 +129,7 @@ def _report(result, as_json: bool) -> int:
     """Print a run's summary (JSON, or readable lines after the live line) and return its exit status."""
     s = result.summary
     if as_json:
-        print(json.dumps(s))
+        print_json(s)
         return result.exit_status
     t = s.get("sim_truth")
     print(file=sys.stderr)
