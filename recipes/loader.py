@@ -38,7 +38,7 @@ from pydantic import BaseModel, ValidationError
 from recipes.errors import Problem, RecipeError
 from recipes.schema import CellProfile, MaterialsBlock, PrintTask, Recipe
 from recipes.yaml_lines import Refused, column_of, line_of, load_yaml_with_lines
-from vision.frame import MAX_FRAME_PIXELS
+from vision.frame import MAX_FRAME_PIXELS, file_kind
 from vision.materials import Material
 from vision.profiles import MAX_RECORDING_POINTS
 from vision.surface import MAX_MESH_NODES, grid_nodes
@@ -86,12 +86,12 @@ def read_text_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> str:
         raise FileRefused("a path with a NUL character")
     mode = os.stat(path)  # a socket or a device is refused before it is opened, a FIFO never waited on
     if not stat.S_ISREG(mode.st_mode):
-        raise FileRefused(f"not a regular file ({_file_kind(mode.st_mode)})")
+        raise FileRefused(f"not a regular file ({file_kind(mode.st_mode)})")
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     with os.fdopen(fd, "rb") as fh:
         mode = os.fstat(fh.fileno())
         if not stat.S_ISREG(mode.st_mode):
-            raise FileRefused(f"not a regular file ({_file_kind(mode.st_mode)})")
+            raise FileRefused(f"not a regular file ({file_kind(mode.st_mode)})")
         if mode.st_size > limit:
             raise FileRefused(f"{mode.st_size} bytes, more than the {limit} a file may have")
         data = fh.read(limit + 1)
@@ -100,19 +100,6 @@ def read_text_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> str:
     if b"\0" in data:
         raise FileRefused("a binary file, not text")
     return data.decode("utf-8")
-
-
-def _file_kind(mode: int) -> str:
-    for test, kind in (
-        (stat.S_ISDIR, "a directory"),
-        (stat.S_ISFIFO, "a FIFO"),
-        (stat.S_ISSOCK, "a socket"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-    ):
-        if test(mode):
-            return kind
-    return "a special file"
 
 
 def describe_read_error(exc: BaseException) -> str:
@@ -324,7 +311,7 @@ def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[
             if file.exists():
                 mode = os.stat(file).st_mode
                 if not stat.S_ISREG(mode):
-                    raise FileRefused(f"not a regular file ({_file_kind(mode)})")
+                    raise FileRefused(f"not a regular file ({file_kind(mode)})")
                 if os.stat(file).st_size > MAX_FILE_BYTES:
                     raise FileRefused(f"more than the {MAX_FILE_BYTES} bytes a file may have")
         except OSError as exc:

@@ -208,7 +208,7 @@ def read_npz(
     try:
         mode = os.stat(path)  # a socket or a device is refused before it is opened, a FIFO never waited on
         if not stat.S_ISREG(mode.st_mode):
-            raise error(f"not a readable .npz {what} (not a regular file: {_file_kind(mode.st_mode)})", name)
+            raise error(f"not a readable .npz {what} (not a regular file: {file_kind(mode.st_mode)})", name)
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise error("no such file", name) from None
@@ -219,7 +219,7 @@ def read_npz(
     with os.fdopen(fd, "rb") as fh:
         mode = os.fstat(fh.fileno())
         if not stat.S_ISREG(mode.st_mode):
-            raise error(f"not a readable .npz {what} (not a regular file: {_file_kind(mode.st_mode)})", name)
+            raise error(f"not a readable .npz {what} (not a regular file: {file_kind(mode.st_mode)})", name)
         if mode.st_size > max_bytes:
             raise error(f"not a readable .npz {what} ({mode.st_size} bytes: larger than {max_bytes})", name)
         try:
@@ -302,7 +302,8 @@ def _npz_headers(
     return out
 
 
-def _file_kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, in words, from its ``st_mode`` (``a FIFO``...)."""
     for test, kind in (
         (stat.S_ISDIR, "a directory"),
         (stat.S_ISFIFO, "a FIFO"),
