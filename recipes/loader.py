@@ -267,6 +267,15 @@ class LoadedRecipe:
     def material(self, name: str) -> Material:
         return self.recipe.materials[name].to_material(name)
 
+    def place_tolerance(self, task: int, material: str) -> tuple[float, float]:
+        """(mm, deg) a placement of ``material`` by pick-and-place task ``task`` may be off the plan: the
+        material's ``place_tolerance_*``, else the task's ``tolerance_*``."""
+        t = self.recipe.tasks[task]
+        spec = self.recipe.materials[material]
+        mm = spec.place_tolerance_mm if spec.place_tolerance_mm is not None else t.tolerance_mm
+        deg = spec.place_tolerance_deg if spec.place_tolerance_deg is not None else t.tolerance_deg
+        return float(mm), float(deg)
+
 
 def load_profile(path: str | Path) -> CellProfile:
     """A cell profile file, checked: with its ``data_dirs`` and the files it names (see the module docstring)."""

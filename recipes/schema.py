@@ -48,6 +48,16 @@ class MaterialSpec(BaseModel):
         5.0,
         description="How far, in mm, a measured length or width may be from the nominal one to match.",
     )
+    place_tolerance_mm: PositiveFloat | None = Field(
+        None,
+        description="How far, in mm, a placed part's position (x, y and its top face's height) may be from the "
+        "plan before the run stops in Fault; default: the task's tolerance_mm",
+    )
+    place_tolerance_deg: PositiveFloat | None = Field(
+        None,
+        description="How far, in degrees, a placed part's yaw and tilt may be from the plan; default: the task's "
+        "tolerance_deg",
+    )
 
     def to_material(self, name: str) -> Material:
         length, width, thickness = self.size
@@ -95,6 +105,11 @@ class RobotSpec(_Strict):
         pattern=r"^(sim|abb://[^\s/:]+(:[0-9]{1,5})?|ur://[^\s/:]+)$",
         description="sim (the simulated cell), abb://HOST[:PORT] (the RAPID server, port 5000 by default) "
         "or ur://HOST (RTDE); the command line's --robot overrides it",
+    )
+    reach_mm: PositiveFloat | None = Field(
+        None,
+        description="The arm's reach: the farthest the flange centre gets from the base frame's origin, mm (e.g. "
+        "2550 for an IRB 4600-40/2.55, 1300 for a UR10); every pose a recipe implies is checked against it",
     )
 
     @property
@@ -320,19 +335,38 @@ class CellProfile(_Strict):
 # ------------------------------------------------------------------------------------------------
 # Recipes
 # ------------------------------------------------------------------------------------------------
+Direction = Literal["+x", "-x", "+y", "-y"]
+
+
 class FillRows(_Strict):
-    """Rows of modules of mixed sizes, placed end to end with a gap (the paper's cladding rows)."""
+    """Rows of modules of mixed sizes, placed end to end with a gap (the paper's cladding rows), in one layer or
+    in courses stacked upward (a wall)."""
 
     origin: Pose6 = Field(
-        description="Start corner of the first row on the surface the modules rest on: x along the rows, "
-        "y across them (rows follow at +y), z the height of that surface"
+        description="Start corner of the first row on the surface the modules rest on, z the height of that "
+        "surface; the rows run along `along` and follow each other along `across`, both axes of this pose"
     )
     row_length_mm: PositiveFloat = Field(description="Length available along each row, mm")
-    rows: PositiveInt = Field(description="Number of rows")
+    rows: PositiveInt = Field(description="Number of rows in a course")
     gap_mm: float = Field(ge=0, description="Gap between modules, along and across rows (mortar), mm")
     modules: list[MaterialName] = Field(
         min_length=1, description="Materials to fill with, longest first preferred near a row's end"
     )
+    along: Direction = Field("+x", description="Direction a row runs in, an axis of the origin pose: +x, -x, +y or -y")
+    across: Direction = Field(
+        "+y", description="Direction the next row follows in, an axis of the origin pose at right angles to `along`"
+    )
+    courses: PositiveInt = Field(
+        1,
+        description="Courses stacked upward, each on the one below (its modules' thickness plus the task's "
+        "bed_joint_mm higher)",
+    )
+
+    @model_validator(mode="after")
+    def _square(self) -> FillRows:
+        if self.along[1] == self.across[1]:
+            raise ValueError(f"along {self.along} and across {self.across} must be at right angles (x and y)")
+        return self
 
 
 class PickPlaceTask(_Strict):
@@ -347,6 +381,22 @@ class PickPlaceTask(_Strict):
         None, description="Placement poses of the parts' bottom-face centres, in order (x along the part's length)"
     )
     fill_rows: FillRows | None = Field(None, description="Fill rows instead of fixed targets")
+    bed_joint_mm: float = Field(
+        0.0,
+        ge=0,
+        description="A layer (mortar, adhesive) something other than this cell lays between a part and what it "
+        "rests on, mm: a target that far above the top of a part below it is supported",
+    )
+    tolerance_mm: PositiveFloat = Field(
+        2.0,
+        description="How far, in mm, a placed part (x, y and its top face's height) may be from the plan before "
+        "the run stops in Fault; a material's place_tolerance_mm overrides it",
+    )
+    tolerance_deg: PositiveFloat = Field(
+        1.0,
+        description="How far, in degrees, a placed part's yaw and tilt may be from the plan; a material's "
+        "place_tolerance_deg overrides it",
+    )
 
     @model_validator(mode="after")
     def _one_plan(self) -> PickPlaceTask:
