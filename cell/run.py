@@ -35,8 +35,9 @@ from drivers.world.build import build_sim
 from drivers.world.faults import FaultPlan
 from drivers.world.world import SimWorld
 from recipes.errors import RecipeError
-from recipes.loader import LoadedRecipe, load_recipe
+from recipes.loader import LoadedRecipe
 from states.context import Progress, RunContext
+from states.preflight import load_checked
 from vision.errors import CellError
 
 __all__ = ["RunError", "RunResult", "live_line", "resume_run", "run_recipe", "run_robot", "sim_context"]
@@ -205,7 +206,7 @@ def run_recipe(
     1: real time, to watch it).
     """
     with stop_signals() as stops:
-        loaded = load_recipe(recipe_path)
+        loaded = load_checked(recipe_path)  # the whole plan checked before anything moves
         plan = FaultPlan.parse(faults)
         url = parse_robot_url(robot_url or loaded.profile.robot.url)
         if not sim and url.kind == "sim":
@@ -292,7 +293,7 @@ def _resume(
     if progress.done:
         raise RunError(f"{run_dir}: the run is already complete")
     try:
-        loaded = load_recipe(info["recipe"])
+        loaded = load_checked(info["recipe"])
     except RecipeError:  # not repeated here: the file run.json names may not be a recipe at all
         raise RunError(
             f"{run_dir}: the recipe it ran, {info['recipe']}, does not load (cell validate says why)"

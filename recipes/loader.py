@@ -23,11 +23,12 @@ Recipes and cell profiles are files people share, so what they make the cell rea
 from __future__ import annotations
 
 import csv
+import difflib
 import math
 import os
 import stat
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
@@ -241,9 +242,46 @@ def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
                     else f"unknown task kind {tag!r}: a task's kind is pick_place, print, or inspect "
                     "with inspect: fibre or tape"
                 )
+            if err["type"] == "extra_forbidden":
+                msg = _unknown_key(data, loc, model)
             problems.append(Problem(name, line_of(lines, loc), _dotted(loc), msg))
         _raise(problems)
         raise RecipeError([Problem(name, None, "", "invalid")]) from None  # pragma: no cover - errors() is never empty
+
+
+def _schema_models() -> list[type[BaseModel]]:
+    """Every model of the schema (recipes, profiles, materials and their parts)."""
+    from recipes import schema
+
+    return [m for m in vars(schema).values() if isinstance(m, type) and issubclass(m, BaseModel) and m is not BaseModel]
+
+
+def _unknown_key(data: object, loc: tuple, model: type[BaseModel]) -> str:
+    """The message for an unknown key at ``loc``: which key, and the nearest field of the models the mapping it
+    is in can be (those that have every other key of that mapping), as a "did you mean"."""
+    key = loc[-1] if loc else "?"
+    node = data
+    for part in loc[:-1]:
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            node = None
+            break
+    present = set(node) if isinstance(node, dict) else set()
+    models = [set(m.model_fields) for m in _schema_models()]
+    rest = present - {key}
+    if len(loc) == 1:  # a top-level key: the file's own model
+        fields = set(model.model_fields)
+    else:
+        fields = set().union(*(names for names in models if rest and rest <= names))
+    if not fields:  # several unknown keys in one mapping: the models that have any of the others
+        fields = set().union(*(names for names in models if rest & names))
+    fields -= present
+    text = f"unknown key {_quote(str(key), 60)}"
+    close = difflib.get_close_matches(str(key), sorted(fields), n=1, cutoff=0.6) if isinstance(key, str) else []
+    if close:
+        return f"{text}: did you mean {close[0]!r}?"
+    return f"{text} (allowed here: {', '.join(sorted(fields))})" if 0 < len(fields) <= 24 else text
 
 
 def load_materials(path: str | Path) -> list[Material]:
@@ -259,6 +297,9 @@ class LoadedRecipe:
     profile: CellProfile
     recipe_path: Path
     profile_path: Path
+    #: where each field is in the recipe and in the profile (:func:`recipes.yaml_lines.line_of`)
+    lines: dict = field(default_factory=dict, repr=False)
+    profile_lines: dict = field(default_factory=dict, repr=False)
 
     @property
     def materials(self) -> list[Material]:
@@ -279,10 +320,15 @@ class LoadedRecipe:
 
 def load_profile(path: str | Path) -> CellProfile:
     """A cell profile file, checked: with its ``data_dirs`` and the files it names (see the module docstring)."""
+    return load_profile_with_lines(path)[0]
+
+
+def load_profile_with_lines(path: str | Path) -> tuple[CellProfile, dict]:
+    """:func:`load_profile`, and where each field is in the file."""
     path = Path(path)
     profile, lines = _load_with_lines(path, CellProfile)
     _raise(_check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
-    return profile
+    return profile, lines
 
 
 def _problem(file: Path, lines: dict, loc: tuple, message: str) -> Problem:
@@ -381,14 +427,14 @@ def load_recipe(path: str | Path) -> LoadedRecipe:
         raise RecipeError(
             [Problem(str(path), line_of(lines, ("cell",)), "cell", f"cell profile {profile_path} not found")]
         )
-    profile = load_profile(profile_path)
+    profile, profile_lines = load_profile_with_lines(profile_path)
     problems = [
         Problem(str(path), line_of(lines, loc), _dotted(loc), msg)
         for loc, msg in check_recipe_against_profile(recipe, profile)
     ]
     problems += _check_toolpaths(recipe, profile, path, lines)
     _raise(problems)
-    return LoadedRecipe(recipe, profile, path, profile_path)
+    return LoadedRecipe(recipe, profile, path, profile_path, lines, profile_lines)
 
 
 def _check_toolpaths(recipe: Recipe, profile: CellProfile, path: Path, lines: dict) -> list[Problem]:

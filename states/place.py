@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.errors import MotionRefused
 from states.context import CLEARANCE_MM, PRESS_MM, Placement, RoutineError, RowState, RunContext, yaw_turn_deg
 from states.targets import advance_rows, commit_row, row_target
 from states.triggers import Trigger
@@ -36,7 +37,15 @@ def next_target(ctx: RunContext, material_name: str) -> tuple[np.ndarray, int, i
     fits = advance_rows(task.fill_rows, state, materials)
     if material_name not in fits:
         raise RoutineError(f"the {material_name} in hand does not fit in row {state.row} (fits: {fits or 'none'})")
-    return row_target(task.fill_rows, state, materials[material_name], materials), index, state.row
+    T = row_target(task.fill_rows, state, materials[material_name], materials, task.bed_joint_mm)
+    return T, index, state.row
+
+
+def _where(ctx: RunContext, index: int, row: int | None) -> str:
+    """``task 1 'wall' target 7 (row 0)``: the task and target a message is about."""
+    task = ctx.task()
+    name = f" {task.name!r}" if task is not None and task.name else ""
+    return f"task {ctx.progress.task}{name} target {index}" + (f" (row {row})" if row is not None else "")
 
 
 def _record(ctx: RunContext, placement: Placement) -> None:
@@ -88,10 +97,15 @@ def run(ctx: RunContext) -> Trigger:
     T_place = min(cands, key=lambda T: yaw_turn_deg(here, T))
     above = T_place.copy()
     above[2, 3] += CLEARANCE_MM + PRESS_MM
-    ctx.travel(above)
-    if not ctx.vacuum_sensed():
-        raise RoutineError(f"{material.name} lost on the way to the assembly (vacuum sensor off); it lies somewhere")
-    ctx.approach(T_place)
+    try:
+        ctx.travel(above)
+        if not ctx.vacuum_sensed():
+            raise RoutineError(
+                f"{material.name} lost on the way to the assembly (vacuum sensor off); it lies somewhere"
+            )
+        ctx.approach(T_place)
+    except MotionRefused as exc:  # the part is still held: say which part and where it was going
+        raise RoutineError(f"{_where(ctx, index, row)}: the {material.name} in hand cannot be placed: {exc}") from exc
     planned = [round(float(v), 4) for v in pose_to_xyzrpy(T_target)]
     placement = Placement(task=p.task, target=index, material=material.name, planned=planned, row=row)
     p.intent = {"act": "release", "placement": dict(placement.__dict__)}

@@ -11,6 +11,8 @@ in a fault, 128 + the signal when a stop signal ended it.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -49,7 +51,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not getattr(args, "command", None):
             parser.print_help()
             return 2
-        return int(args.func(args))
+        status = int(args.func(args))
+        sys.stdout.flush()  # a reader gone (``cell schema | head``) shows here, not at exit
+        return status
+    except BrokenPipeError:
+        # the reader of stdout went away: what it read was all it wanted; no traceback at exit either
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except CellError as exc:
         print(f"{type(exc).__name__}: {one_line(str(exc))}", file=sys.stderr)
         return 2

@@ -9,8 +9,12 @@ import numpy as np
 
 def register(sub) -> None:
     """Add ``validate`` and ``schema`` to the subcommands ``sub``."""
-    v = sub.add_parser("validate", help="check a recipe and its cell profile; exit 0 or 2")
-    v.add_argument("recipe")
+    v = sub.add_parser(
+        "validate",
+        help="check a recipe and its cell profile, everything the plan implies (every pose against the workspace "
+        "and reach, every file, units, zones, targets), or a cell profile alone; exit 0 or 2",
+    )
+    v.add_argument("recipe", help="a recipe, or a cell profile")
     v.set_defaults(func=_cmd_validate)
 
     sc = sub.add_parser("schema", help="print the JSON Schema of recipes and cell profiles")
@@ -23,10 +27,32 @@ def register_machine(sub) -> None:
     m.set_defaults(func=_cmd_machine)
 
 
-def _cmd_validate(args: argparse.Namespace) -> int:
-    from recipes.loader import load_recipe, toolpath_of
+def _is_profile(path: str) -> bool:
+    """Whether the YAML file at ``path`` is a cell profile (a ``robot:`` and ``tools:``, no ``tasks:``)."""
+    from recipes.errors import RecipeError
+    from recipes.loader import read_yaml
 
-    loaded = load_recipe(args.recipe)
+    try:
+        data, _ = read_yaml(path)
+    except RecipeError:
+        return False  # load_recipe says what is wrong with it
+    return isinstance(data, dict) and "tasks" not in data and "robot" in data and "tools" in data
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from recipes.loader import toolpath_of
+    from states.preflight import check_profile, load_checked
+
+    if _is_profile(args.recipe):
+        profile = check_profile(args.recipe)
+        kinds = [t.kind for t in profile.tools]
+        print(
+            f"{args.recipe}: ok (cell profile {profile.name}: {len(kinds)} tools, "
+            f"{len(profile.pickup_zones)} pickup zones, camera {profile.camera.mounting}"
+            f"{', bed' if profile.bed else ''}{', profiler' if profile.profiler else ''})"
+        )
+        return 0
+    loaded = load_checked(args.recipe)
     tasks = loaded.recipe.tasks
     n = sum(len(t.targets or []) for t in tasks if t.kind == "pick_place")
     rows = sum(1 for t in tasks if t.kind == "pick_place" and t.fill_rows)

@@ -84,11 +84,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from cell.devices import parse_robot_url
     from cell.report import live_line
     from cell.run import run_recipe
-    from recipes.loader import load_recipe
+    from states.preflight import load_checked
 
     if args.record is not None and not str(args.record).endswith(".db3"):
         raise UsageError(f"--record {args.record}: recordings are .db3 files (pyrealsense2 2.58+)")
-    url = parse_robot_url(args.robot or load_recipe(args.recipe).profile.robot.url)
+    url = parse_robot_url(args.robot or load_checked(args.recipe).profile.robot.url)
     if url.kind != "sim":
         what = "air-run the recipe (simulated world)" if args.sim else "run the recipe on the real cell"
         confirm(f"This will move the real robot at {url} to {what}.", args.yes)

@@ -2,7 +2,7 @@
 # a chessboard on the table, a pickup zone for boards, one for cladding, and the assembly table.
 # Poses are [x, y, z, roll, pitch, yaw] in mm and degrees in the robot base frame (fixed-axis XYZ).
 name: sim_abb_irb4600
-robot: {url: sim}               # a real cell: {url: "abb://192.168.125.1:5000"}; or --robot URL
+robot: {url: sim, reach_mm: 2550}   # a real cell: {url: "abb://192.168.125.1:5000", ...}; or --robot URL
 tools:
   - name: panel_gripper         # Schmalz area gripper for insulation and cement boards
     kind: vacuum

@@ -3,7 +3,7 @@
 # the bed, about [-43, -72] mm beside the TCP and 187 mm above it), a blue print bed and a chessboard.
 # Poses are [x, y, z, roll, pitch, yaw] in mm and degrees in the robot base frame (fixed-axis XYZ).
 name: sim_ur10_print
-robot: {url: sim}                 # a real cell: {url: "ur://192.168.1.10"}; or --robot URL
+robot: {url: sim, reach_mm: 1300}   # a real cell: {url: "ur://192.168.1.10", ...}; or --robot URL
 tools:
   - name: extruder
     kind: extruder

@@ -36,7 +36,10 @@ def _stopped_after_the_release(tmp_path: Path, part_there: bool) -> Path:
     last = progress["placements"].pop()
     assert last["target"] == 1
     progress.update(
-        task=0, done=False, holding=last["material"], T_tcp_part=np.eye(4).tolist(),
+        task=0,
+        done=False,
+        holding=last["material"],
+        T_tcp_part=np.eye(4).tolist(),
         intent={"act": "release", "placement": last},
     )
     if not part_there:  # it fell off on the way: it lies far from every target

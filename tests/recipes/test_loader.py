@@ -31,7 +31,7 @@ def test_every_problem_reported_with_its_line(tmp_path):
     lines = str(exc.value).splitlines()
     assert f"{p}:4: materials.no.size[1]: Input should be greater than 0" in lines
     assert any(line.startswith(f"{p}:5: materials.no.tolerance:") for line in lines)
-    assert any(line.startswith(f"{p}:6: materials.other.colour: Extra inputs") for line in lines)
+    assert any(line.startswith(f"{p}:6: materials.other.colour: unknown key 'colour'") for line in lines)
     assert len(exc.value.problems) == 3
 
 

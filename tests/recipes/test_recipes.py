@@ -71,7 +71,7 @@ def test_a_good_recipe_loads(tmp_path):
         (("      - [700, 0, 0, 0, 0, 0]", "      - [9000, 0, 0, 0, 0, 0]"), ":11: tasks[0].targets[0]: target [9000.0"),
         (("kind: pick_place", "kind: weld"), ":6: tasks[0]: unknown task kind 'weld': a task's kind is pick_place"),
         (("    targets:\n      - [700, 0, 0, 0, 0, 0]\n", ""), ":6: tasks[0]: give either targets: or fill_rows:"),
-        (("name: t", "name: t\ncolour: on"), ":2: colour: Extra inputs are not permitted"),
+        (("name: t", "name: t\ncolour: on"), ":2: colour: unknown key 'colour'"),
         (("tolerance: 8", "tolerance: off"), ":4: materials.a.tolerance: Input should be a valid number"),
     ],
 )
