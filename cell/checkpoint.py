@@ -23,6 +23,7 @@ from pydantic import TypeAdapter, ValidationError
 from cell.runs import FRAME_POLICIES, RunError
 from drivers.world.build import build_sim
 from drivers.world.faults import FaultPlan
+from drivers.world.scene import SceneError
 from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe, describe_read_error, read_text_file
 from states.context import Progress
@@ -140,7 +141,7 @@ def progress_problem(progress: Progress, loaded: LoadedRecipe) -> str | None:
     for key in ("T_flange_cam", "T_tcp_part"):
         if getattr(progress, key) is not None and not _pose_ok(getattr(progress, key)):
             return f"{key}: not a rigid 4x4 pose"
-    for key in ("retries", "calibrated_picks"):
+    for key in ("retries", "calibrated_picks", "inspect_unseen"):
         if (getattr(progress, key) or 0) < 0:
             return f"{key}: negative"
     for key in ("calibrated_task",):
@@ -159,7 +160,8 @@ def progress_problem(progress: Progress, loaded: LoadedRecipe) -> str | None:
             return f"placements[{i}].target: not a target of the recipe"
         if not _finite(p.planned, 6) or (p.measured is not None and not _finite(p.measured, 3)):
             return f"placements[{i}]: not a pose of six finite numbers"
-        if not _finite([v for v in (p.error_mm, p.error_deg) if v is not None]):
+        errors = (p.error_mm, p.error_deg, p.error_z_mm, p.tilt_deg, p.measured_top_z)
+        if not _finite([v for v in errors if v is not None]):
             return f"placements[{i}]: errors not finite"
     for k, r in progress.rows.items():
         if not 0 <= k < n or r.row < 0 or not _finite([r.progress_mm, r.offset_mm]):
@@ -173,7 +175,7 @@ def restore_world(run_dir: Path, data: dict, loaded: LoadedRecipe, info: dict) -
     :class:`RunError`."""
     try:
         ref = build_sim(loaded, int(info.get("seed", 0)), FaultPlan.parse(info.get("faults") or [])).to_json()
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError, SceneError) as exc:
         raise RunError(f"{run_dir}: the recipe's sim world cannot be built ({type(exc).__name__}: {exc})") from None
     problem = _shape_problem(data, ref, "world")
     if problem:

@@ -42,9 +42,15 @@ class Placement:
     material: str
     planned: list[float]  # bottom-face centre [x, y, z, roll, pitch, yaw]
     row: int | None = None
-    measured: list[float] | None = None  # [x, y, yaw] of the bottom-face centre, from Inspect
-    error_mm: float | None = None
-    error_deg: float | None = None
+    measured: list[float] | None = None  # [x, y, yaw] of the top-face centre, from Inspect
+    error_mm: float | None = None  # in the x-y plane: hypot of the errors along and across the part
+    error_deg: float | None = None  # of the yaw
+    measured_top_z: float | None = None  # height of the top face, from Inspect (base z, mm)
+    error_z_mm: float | None = None  # the top face's height less the planned one (negative: below plan)
+    tilt_deg: float | None = None  # angle between the top face's normal and the planned one
+    #: how Inspect measured it: "detected" (the detection found it), "plan" (against the plan's edges, its
+    #: neighbours too close to separate), "height" (its top face only: its sides were not found), "unseen"
+    inspected: str | None = None
 
 
 @dataclass
@@ -73,6 +79,8 @@ class Progress:
     faults: list[str] = field(default_factory=list)
     printed_tasks: list[int] = field(default_factory=list)  # print tasks finished
     inspected_tasks: list[int] = field(default_factory=list)  # inspect tasks finished
+    #: placements whose position Inspect could not measure (flagged by an ``inspect_unseen`` event)
+    inspect_unseen: int = 0
     #: the irreversible act under way, committed before it is done and cleared once its outcome is recorded
     #: (``{"act": "release", "placement": {...}}``): a run stopped in between resolves it by looking
     intent: dict[str, Any] | None = None
@@ -93,6 +101,7 @@ class Progress:
             "faults": list(self.faults),
             "printed_tasks": list(self.printed_tasks),
             "inspected_tasks": list(self.inspected_tasks),
+            "inspect_unseen": self.inspect_unseen,
             "intent": self.intent,
             "done": self.done,
         }

@@ -12,7 +12,8 @@ import numpy as np
 
 from states.context import CLEARANCE_MM, PRESS_MM, RoutineError, RunContext
 from states.triggers import Trigger
-from vision.detect import DetectionParams, detect_materials
+from vision.detect import Detection, DetectionParams, detect_materials
+from vision.frame import Frame
 from vision.materials import Material
 from vision.overlay import draw_detections
 from vision.poses import circular_axis_mean_deg, invert, pose_from_xyzrpy, pose_to_xyzrpy
@@ -45,8 +46,12 @@ def look(
     name: str,
     frames: int,
     table_z: float,
+    near_mm: float = MOVED_MM,
+    captured: list[tuple[Frame, Detection | None]] | None = None,
 ):
-    """Capture ``frames`` views from above (x, y) aligned with ``yaw``; the detections near (x, y)."""
+    """Capture ``frames`` views from above (x, y) aligned with ``yaw``; the detections within ``near_mm`` of
+    (x, y), one a frame at most (the highest). ``captured``, when given, gets every frame captured with its
+    detection (None where there was none), in order."""
     ctx.travel(ctx.camera_over(x, y, z_top + view_height_mm(material), yaw))
     found = []
     for k in range(frames):
@@ -55,9 +60,11 @@ def look(
         ctx.keep(f"{name}_{k}", frame, decision=k == 0)
         if k == 0:
             ctx.save_image(name, draw_detections(frame.color, result))
-        near = [d for d in result.detections if np.hypot(d.center[0] - x, d.center[1] - y) < MOVED_MM]
+        near = [d for d in result.detections if np.hypot(d.center[0] - x, d.center[1] - y) < near_mm]
         if near:
             found.append(near[0])
+        if captured is not None:
+            captured.append((frame, near[0] if near else None))
     return found
 
 

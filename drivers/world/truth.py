@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from drivers.world.bed import PrintBed
 from drivers.world.tape import SimTape
@@ -20,9 +21,12 @@ from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe
 from recipes.schema import TapeInspectTask
 from vision.deposit_map import DepositMap
-from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy, yaw_deg
+from vision.poses import axis_angle_difference_deg, pose_from_xyzrpy, transform_points, yaw_deg
 from vision.print_quality import confusion
 from vision.segments import intersect, nearest_on_segment
+
+#: The cost of giving a part to a target it cannot be (outside its footprint, another material): never chosen.
+_UNASSIGNABLE = 1e12
 
 
 class PlannedPart(Protocol):
@@ -43,42 +47,69 @@ class SeenCrossing(Protocol):
 
 
 def sim_truth(world: SimWorld, loaded: LoadedRecipe, placements: Sequence[PlannedPart]) -> dict:
-    """Each placed part's true pose against its planned pose; targets left empty or filled twice."""
+    """Each placed part's true pose against its planned pose, in 3D; targets left empty or filled twice, parts
+    resting below (fallen into a gap) or above their targets, tilted, and parts released into parts.
+
+    Parts are given to the targets placed (one part each, of the target's material, lying in the target's
+    footprint: its centre within half the material's width of the target's in x-y, at any height) so the
+    parts' total 3D distance to their targets is least; a target no part is given to is ``missing``, one with
+    more parts of its material in its footprint than were given to any target ``double_placed`` (a part lying
+    on a part). A part given to its target whose top face lies more than the placement tolerance
+    (:meth:`~recipes.loader.LoadedRecipe.place_tolerance`) below the plan is ``low`` (it fell into a gap, or
+    tipped), above it ``high`` (it rests on something it was placed into); one tilted more than the tolerance,
+    ``tilted``. ``collisions`` counts the releases of a part into another (``collided``: which into which, how
+    deep), from the world's record.
+    """
     mats = {m.name: m for m in loaded.materials}
     parts = [world.scene.boxes[i] for i in world.parts() if i != world.attached]
-    errors, yaws, double, missing = [], [], [], []
-    planned_targets: list[tuple[str, list[float], str]] = [
-        (p.material, p.planned, f"{p.task}:{p.target}") for p in placements
-    ]
+    missing: list[str] = []
     for ti, task in enumerate(loaded.recipe.tasks):
         if task.kind == "pick_place" and task.targets is not None:
             done = {p.target for p in placements if p.task == ti}
-            for k in range(len(task.targets)):
-                if k not in done:
-                    missing.append(f"{ti}:{k}")
-    # each part lying in the footprint of a placement's target is the target's whose position it is nearest
-    # in 3D, at any height: a part lying on a part makes its target doubled, wherever it came to rest
-    targets = [(mats[material], pose_from_xyzrpy(planned), label) for material, planned, label in planned_targets]
-    owned: list[list] = [[] for _ in targets]
-    for b in parts:
-        best, best_d = None, np.inf
-        for k, (m, T, _) in enumerate(targets):
-            if np.linalg.norm(b.T_base_box[:2, 3] - T[:2, 3]) >= m.width_mm / 2:
-                continue
-            d = float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3]))
-            if d < best_d:
-                best, best_d = k, d
-        if best is not None:
-            owned[best].append((best_d, b))
-    for (_, T, label), near in zip(targets, owned, strict=True):
-        if not near:
+            missing += [f"{ti}:{k}" for k in range(len(task.targets)) if k not in done]
+    targets = [(mats[p.material], pose_from_xyzrpy(p.planned), f"{p.task}:{p.target}", p) for p in placements]
+    # which part may be which target's, and at what 3D distance
+    cost = np.full((len(parts), len(targets)), np.inf)
+    for a, b in enumerate(parts):
+        for k, (m, T, _, _) in enumerate(targets):
+            if b.material == m.name and np.linalg.norm(b.T_base_box[:2, 3] - T[:2, 3]) < m.width_mm / 2:
+                cost[a, k] = float(np.linalg.norm(b.T_base_box[:3, 3] - T[:3, 3]))
+    given: dict[int, int] = {}
+    if cost.size and np.isfinite(cost).any():
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, _UNASSIGNABLE))
+        given = {int(k): int(a) for a, k in zip(rows, cols, strict=True) if np.isfinite(cost[a, k])}
+    taken = set(given.values())
+    errors, yaws, dzs, tilts, double, low, high, tilted, scored = [], [], [], [], [], [], [], [], []
+    for k, (m, T, label, placement) in enumerate(targets):
+        if k not in given:
             missing.append(label)
             continue
-        if len(near) > 1:
+        if any(np.isfinite(cost[a, k]) and a not in taken for a in range(len(parts))):
             double.append(label)
-        d, b = min(near, key=lambda x: x[0])
-        errors.append(d)
+        b = parts[given[k]]
+        mm, deg = loaded.place_tolerance(placement.task, placement.material)
+        planned_top = transform_points(T, [0.0, 0.0, m.thickness_mm])
+        dz = float(b.top_center()[2] - planned_top[2])
+        tilt = float(np.degrees(np.arccos(np.clip(b.T_base_box[:3, 2] @ T[:3, 2], -1.0, 1.0))))
+        errors.append(float(cost[given[k], k]))
         yaws.append(float(axis_angle_difference_deg(yaw_deg(b.T_base_box), yaw_deg(T))))
+        dzs.append(abs(dz))
+        tilts.append(tilt)
+        if dz < -mm:
+            low.append({"target": label, "below_mm": round(-dz, 3)})
+        elif dz > mm:
+            high.append({"target": label, "above_mm": round(dz, 3)})
+        if tilt > deg:
+            tilted.append({"target": label, "tilt_deg": round(tilt, 3)})
+        scored.append(
+            {
+                "target": label,
+                "part": b.name,
+                "error_mm": round(errors[-1], 4),
+                "height_error_mm": round(dz, 4),
+                "tilt_deg": round(tilt, 4),
+            }
+        )
 
     def stats(v):
         return (
@@ -90,9 +121,20 @@ def sim_truth(world: SimWorld, loaded: LoadedRecipe, placements: Sequence[Planne
     return {
         "placement_error_mm": stats(errors),
         "yaw_error_deg": stats(yaws),
+        "height_error_mm": stats(dzs),
+        "tilt_deg": stats(tilts),
         "double_placed": double,
         "missing": missing,
+        "low": low,
+        "high": high,
+        "tilted": tilted,
+        "collisions": len(world.collisions),
+        "collided": [
+            {"part": c.part, "into": c.other, "depth_mm": round(c.depth_mm, 3), "time_s": round(c.time_s, 3)}
+            for c in world.collisions
+        ],
         "parts_scored": len(errors),
+        "parts": scored,
     }
 
 
