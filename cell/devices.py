@@ -25,7 +25,7 @@ from drivers.lifecycle import Lifecycle
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from drivers.realsense import RecordingWriter
 from drivers.safety import GuardedRobot
-from drivers.sim.camera import SimBedCamera, SimCamera, SimInspectionCamera
+from drivers.sim.camera import SimBedCamera, SimCamera, SimCellCamera, SimInspectionCamera
 from drivers.sim.extruder import SimExtruder
 from drivers.sim.profiler import SimPoseStream, SimProfiler
 from drivers.sim.robot import SimRobot
@@ -190,19 +190,28 @@ class SimDrivers:
 def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: float = 0.0) -> SimDrivers:
     """The simulated drivers of a world as the recipe's cell profile describes them: the robot (within the
     workspace and speed limit; ``time_scale``: wall seconds a motion takes a simulated second, 0 as fast as it
-    computes), the camera (a printing cell's sees its bed, an inspection cell's its draped parts, others the
-    scene), the extruder of a printing cell and the profiler and pose stream of a cell that scans tapes."""
+    computes), the camera, the extruder of a cell with a bed and the profiler and pose stream of a cell that
+    scans tapes (a profiler in the profile, tapes in the world).
+
+    The camera renders what the world holds: a world of one kind has the camera of that kind (a printing
+    cell's sees its bed, an inspection cell's its draped parts, a pick-and-place cell's the scene); a world of
+    several (parts and a bed, parts and draped parts, ...) has :class:`~drivers.sim.camera.SimCellCamera`, which
+    renders them all, composited by depth, at the profile's intrinsics."""
     p = loaded.profile
     robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s, time_scale=time_scale)
     c = p.camera
     K, w, h = sim_intrinsics(c.width, c.height, c.fx_px)
+    fixed = pose_from_xyzrpy(c.T_base_cam) if c.mounting == "fixed" else None
+    kinds = sum((bool(world.scene.boxes), world.bed is not None, world.textile is not None))
     out = SimDrivers(robot, SimCamera(world, seed=seed))
     if world.bed is not None:
         out.extruder = SimExtruder(world.bed, world=world)
         robot.motion_listeners.append(out.extruder.motion)
+    if kinds > 1:
+        out.camera = SimCellCamera(world, K, w, h, seed=seed, T_base_cam=fixed)
+    elif world.bed is not None:
         out.camera = SimBedCamera(world, world.bed, K, w, h, seed=seed)
-    elif world.textile is not None or c.mounting == "fixed":
-        fixed = pose_from_xyzrpy(c.T_base_cam) if c.mounting == "fixed" else None
+    elif world.textile is not None or fixed is not None:
         out.camera = SimInspectionCamera(world, K, w, h, seed=seed, T_base_cam=fixed)
     spec = p.profiler
     if spec is not None and world.tapes:

@@ -3,12 +3,18 @@
 The summary (``summary.json``, and the last line of ``cell run --json``) says what was planned and placed,
 the retries and faults, the times, what the camera measured of the placed parts, the print's and the
 inspections' reports and, in a dry run, the sim's truth (:mod:`drivers.world.truth`).
+
+A resumed run's summary is the whole run's: every task's report, those of the tasks done before the resume
+included (carried in the checkpoint, :class:`Resumed`), and the sim's truth of them; its ``state`` and
+``faults`` are this attempt's, and ``resumed`` says what it resumed from (the state the checkpoint was left
+in, and the faults the attempts before it ended in).
 """
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from drivers.world.truth import inspection_truth, print_truth, sim_truth
 from drivers.world.world import SimWorld
@@ -62,16 +68,47 @@ def live_line() -> Callable[[str, bool], None]:
     return show
 
 
-def summarise(ctx: RunContext, world: SimWorld | None, final: str, wall_s: float, run_dir: str) -> dict:
-    """The run's summary (module docstring); in a dry run with the sim's truth."""
+#: The sim's truth of a task that only the attempt that did it can score (it needs the deposit map, the tape's
+#: recording): a resumed run carries it over from the attempts before.
+CARRIED_TRUTH = ("print", "map", "line_width_mm_mean", "inspections")
+
+
+@dataclass
+class Resumed:
+    """What a resumed run's summary takes from the attempts before it (module docstring).
+
+    ``from_state``: the state its checkpoint was left in; ``faults``: how many of the progress's faults (the
+    first ones) the attempts before it ended in; ``print_report``, ``inspection_reports``: the reports of the
+    tasks they finished; ``sim_truth``: the sim's truth of those tasks (:data:`CARRIED_TRUTH`).
+    """
+
+    from_state: str
+    faults: int = 0
+    print_report: dict | None = None
+    inspection_reports: list[dict] = field(default_factory=list)
+    sim_truth: dict = field(default_factory=dict)
+
+
+def carried_truth(summary: dict) -> dict:
+    """The part of a summary's sim truth a resumed run carries over (:data:`CARRIED_TRUTH`)."""
+    truth = summary.get("sim_truth") or {}
+    return {k: truth[k] for k in CARRIED_TRUTH if k in truth}
+
+
+def summarise(
+    ctx: RunContext, world: SimWorld | None, final: str, wall_s: float, run_dir: str, resumed: Resumed | None = None
+) -> dict:
+    """The run's summary (module docstring); in a dry run with the sim's truth. ``run_dir`` is given absolute;
+    ``resumed``: what a resumed run takes from the attempts before it."""
     loaded, progress = ctx.loaded, ctx.progress
+    earlier = resumed.faults if resumed is not None else 0
     summary = {
         "recipe": loaded.recipe.name,
         "state": final,
         "planned": planned_parts(loaded, progress),
         "placed": len(progress.placements),
         "retries": progress.retries,
-        "faults": list(progress.faults),
+        "faults": list(progress.faults[earlier:]),
         "sim_seconds": round(world.clock_s, 2) if world is not None else None,
         "wall_seconds": round(wall_s, 2),
         "run_dir": run_dir,
@@ -79,19 +116,25 @@ def summarise(ctx: RunContext, world: SimWorld | None, final: str, wall_s: float
         "camera": ctx.camera.name,
         "inspect": _inspect_stats(progress),
     }
+    if resumed is not None:
+        summary["resumed"] = {"from_state": resumed.from_state, "earlier_faults": list(progress.faults[:earlier])}
     if ctx.print_report is not None:
         summary["print"] = ctx.print_report
     if ctx.inspection_reports:
-        summary["inspections"] = ctx.inspection_reports
+        summary["inspections"] = sorted(ctx.inspection_reports, key=lambda r: r["task"])
     if world is not None:
-        summary["sim_truth"] = _sim_truth(ctx, world, summary)
+        summary["sim_truth"] = _sim_truth(ctx, world, summary, resumed.sim_truth if resumed is not None else {})
     return summary
 
 
-def _sim_truth(ctx: RunContext, world: SimWorld, summary: dict) -> dict:
-    """Where the parts really are, what the print really laid, what the inspections should have found."""
+def _sim_truth(ctx: RunContext, world: SimWorld, summary: dict, earlier: dict) -> dict:
+    """Where the parts really are, what the print really laid, what the inspections should have found (of the
+    tasks done before a resume: ``earlier``, their truth as the attempt that did them scored it)."""
     loaded = ctx.loaded
     truth = sim_truth(world, loaded, ctx.progress.placements)
+    for key in ("print", "map", "line_width_mm_mean"):
+        if key in earlier:
+            truth[key] = earlier[key]
     if ctx.print_job is not None and world.bed is not None:
         job = ctx.print_job
         pt = print_truth(world.bed, job.dmap, job.crossings, job.polylines, job.corrected_at_move)
@@ -100,18 +143,25 @@ def _sim_truth(ctx: RunContext, world: SimWorld, summary: dict) -> dict:
         truth["line_width_mm_mean"] = pt["line_width_mm_mean"]
         if "print" in summary:
             summary["print"]["intersections"]["within_1mm"] = pt["found_within_1mm"]
+    inspections = dict(earlier.get("inspections", {}))
     if ctx.inspection_results:
-        truth["inspections"] = inspection_truth(world, loaded, ctx.inspection_results)
+        inspections.update(inspection_truth(world, loaded, ctx.inspection_results))
+    if inspections:
+        truth["inspections"] = dict(sorted(inspections.items(), key=lambda kv: int(kv[0])))
     return truth
 
 
 def _inspect_stats(progress: Progress) -> dict:
+    """What Inspect measured of the placed parts: how many, their errors in plan, yaw, height and tilt, and
+    how many it could not measure (``unseen``)."""
     errs = [p.error_mm for p in progress.placements if p.error_mm is not None]
-    yaws = [p.error_deg for p in progress.placements if p.error_deg is not None]
+    out: dict = {"measured": len(errs), "unseen": progress.inspect_unseen}
     if not errs:
-        return {"measured": 0}
-    return {
-        "measured": len(errs),
-        "error_mm": {"mean": round(sum(errs) / len(errs), 4), "max": round(max(errs), 4)},
-        "yaw_error_deg": {"mean": round(sum(yaws) / len(yaws), 4), "max": round(max(yaws), 4)},
-    }
+        return out
+    yaws = [p.error_deg for p in progress.placements if p.error_deg is not None]
+    heights = [abs(p.error_z_mm) for p in progress.placements if p.error_z_mm is not None]
+    tilts = [p.tilt_deg for p in progress.placements if p.tilt_deg is not None]
+    for key, values in (("error_mm", errs), ("yaw_error_deg", yaws), ("height_error_mm", heights), ("tilt_deg", tilts)):
+        if values:
+            out[key] = {"mean": round(sum(values) / len(values), 4), "max": round(max(values), 4)}
+    return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from cell.devices import (
     start_devices,
 )
 from cell.machine import CellMachine
-from cell.report import ProgressLine, live_line, summarise
+from cell.report import CARRIED_TRUTH, ProgressLine, Resumed, carried_truth, live_line, summarise
 from cell.runs import RunError, RunLock, RunStore, write_json_atomic
 from cell.stopping import StopRequested, StopSignals, stop_signals
 from drivers.realsense import RecordingWriter
@@ -65,17 +66,26 @@ def _execute(
     progress: Progress,
     live: Callable[[str, bool], None] | None,
     stops: StopSignals,
+    resumed: Resumed | None = None,
 ) -> RunResult:
     """Walk the machine over connected devices (:func:`~cell.devices.start_devices`), checkpointing every
     transition; then make the cell safe, close the devices and write the summary.
 
     A stop signal (``stops``) while the machine runs is a fault like any other; once the machine is in
-    Fault, or has ended, no signal interrupts what follows (safing, checkpoint, summary)."""
+    Fault, or has ended, no signal interrupts what follows (safing, checkpoint, summary). A resumed run
+    (``resumed``) starts with the reports of the tasks done before it, and its summary is the whole run's."""
     world = devices.world
     ctx = _context(loaded, devices, store, progress)
+    if live is not None:
+        ctx.event = _showing_warnings(store.event)
+    truth: dict = {}
+    if resumed is not None:
+        ctx.print_report = resumed.print_report
+        ctx.inspection_reports = list(resumed.inspection_reports)
+        truth.update(resumed.sim_truth)
     t0 = time.monotonic()
     store.clock = (lambda: world.clock_s) if world is not None else (lambda: time.monotonic() - t0)
-    checkpoint = _checkpointer(store, progress, world)
+    checkpoint = _checkpointer(store, progress, world, lambda: _carried(ctx, truth))
     ctx.commit = lambda: checkpoint(store.state)  # an irreversible act's intent, before the act
     line = ProgressLine(loaded, progress, "sim" if world is not None else "t", store.clock)
 
@@ -100,26 +110,37 @@ def _execute(
     checkpoint(final)  # again, with what the final state recorded (the fault's reason)
     _close_run_devices(devices, store)
     wall = _add_wall_time(store, time.perf_counter() - wall0)
-    summary = summarise(ctx, world, final, wall, str(store.path))
+    summary = summarise(ctx, world, final, wall, str(store.path.absolute()), resumed)
     if stops.received:
         summary["stopped_by"] = signal.Signals(stops.first).name
+    truth.update(carried_truth(summary))  # what a resume cannot score again, carried in the checkpoint
+    checkpoint(final)
     store.write_json("summary.json", summary)
     store.event("summary", **{k: v for k, v in summary.items() if k != "run_dir"})
     store.close()
     return RunResult(final, summary, stops.first)
 
 
-def _checkpointer(store: RunStore, progress: Progress, world: SimWorld | None) -> Callable[[str], None]:
-    """Writes ``checkpoint.json``: the state, the progress and, in a dry run, the sim world, in one atomic write
+def _checkpointer(
+    store: RunStore, progress: Progress, world: SimWorld | None, carried: Callable[[], dict]
+) -> Callable[[str], None]:
+    """Writes ``checkpoint.json``: the state, the progress, the reports of the tasks done (``carried()``: what a
+    resumed run's summary takes over, :func:`_carried`) and, in a dry run, the sim world, in one atomic write
     (never one without the other, whenever the process is killed)."""
 
     def checkpoint(state: str) -> None:
-        record = {"state": state, "progress": progress.to_json()}
+        record = {"state": state, "progress": progress.to_json(), "carried": carried()}
         if world is not None:
             record["world"] = world.to_json()
         write_json_atomic(store.path / "checkpoint.json", record)
 
     return checkpoint
+
+
+def _carried(ctx: RunContext, truth: dict) -> dict:
+    """What the checkpoint carries for a resumed run's summary: the print's report, the inspections' reports and
+    the sim's truth of the tasks only the attempt that did them can score (:data:`cell.report.CARRIED_TRUTH`)."""
+    return {"print": ctx.print_report, "inspections": ctx.inspection_reports, "sim_truth": truth}
 
 
 def _extruder_off(devices: Devices, store: RunStore) -> None:
@@ -147,6 +168,18 @@ def _add_wall_time(store: RunStore, seconds: float) -> float:
     run_info["wall_seconds"] = wall
     write_json_atomic(store.path / "run.json", run_info)
     return wall
+
+
+def _showing_warnings(event: Callable[..., None]) -> Callable[..., None]:
+    """``event``, and an event that carries a ``warning`` (a placement Inspect could not measure...) also
+    shown in the run's output, on stderr."""
+
+    def logged(kind: str, **data) -> None:
+        event(kind, **data)
+        if isinstance(data.get("warning"), str):
+            print(f"\nwarning: {data['warning']}", file=sys.stderr, flush=True)
+
+    return logged
 
 
 def _context(loaded: LoadedRecipe, devices: Devices, store: RunStore, progress: Progress) -> RunContext:
@@ -311,6 +344,8 @@ def _resume(
     url = parse_robot_url(robot_url) if robot_url else recorded
     if (url.kind == "sim") != (recorded.kind == "sim"):
         raise RunError(f"{run_dir}: the run used the robot {recorded}; it cannot be resumed with {url}")
+    resumed = restore_carried(run_dir, ckpt.get("carried"), progress, loaded)
+    resumed.from_state = ckpt["state"]
     world = None
     if world_json is not None:
         world = restore_world(run_dir, world_json, loaded, info)
@@ -325,7 +360,110 @@ def _resume(
     except BaseException:
         close_devices(devices)
         raise
-    return _execute(loaded, store, devices, progress, live, stops)
+    return _execute(loaded, store, devices, progress, live, stops, resumed)
+
+
+_MAYBE_NUMBER = (int, float, type(None))
+#: What the summary's readers (``cell resume``'s lines) take from a carried report or its truth, by inspection
+#: kind: each key's JSON types, a mapping's keys in turn, ``[spec]`` a list of items; other keys are free.
+_REPORTS = {
+    "tape": {
+        "task": int,
+        "inspect": str,
+        "window_count": int,
+        "width_mm": _MAYBE_NUMBER,
+        "thickness_mm": _MAYBE_NUMBER,
+        "lateral_offset_mm": _MAYBE_NUMBER,
+        "defects": [{"kind": str}],
+    },
+    "fibre": {"task": int, "inspect": str, "elements": int, "evaluated": int, "ranks": {"good": int}},
+}
+_TRUTHS = {
+    "tape": {
+        "width_error_um_max": _MAYBE_NUMBER,
+        "thickness_error_um_max": _MAYBE_NUMBER,
+        "lateral_error_um_max": _MAYBE_NUMBER,
+        "defects_found": int,
+        "defects": list,
+    },
+    "fibre": {"systems_right_fraction": _MAYBE_NUMBER, "angle_error_deg": (type(None), {"mean": (int, float)})},
+}
+#: The rest of the carried truth: the print's (each key's spec, as above).
+_PRINT_TRUTH = {"print": dict, "map": dict, "line_width_mm_mean": (int, float)}
+
+
+def _spec_problem(value: object, spec: object, where: str) -> str | None:
+    """Where ``value`` (JSON data) is not what ``spec`` says, or None: a type (booleans are not numbers), a tuple
+    of specs (any of them), a mapping of required keys to their specs (other keys are free), ``[spec]`` a list
+    of items."""
+    if isinstance(spec, tuple):
+        if any(_spec_problem(value, one, where) is None for one in spec):
+            return None
+        return f"{where}: not of the kind a run writes there"
+    if isinstance(spec, dict):
+        if not isinstance(value, dict):
+            return f"{where}: expected an object"
+        for key, sub in spec.items():
+            if key not in value:
+                return f"{where}.{key}: missing"
+            if problem := _spec_problem(value[key], sub, f"{where}.{key}"):
+                return problem
+        return None
+    if isinstance(spec, list):
+        if not isinstance(value, list):
+            return f"{where}: expected a list"
+        return next((p for i, v in enumerate(value) if (p := _spec_problem(v, spec[0], f"{where}[{i}]"))), None)
+    assert isinstance(spec, type)
+    ok = isinstance(value, spec) and (spec is bool or not isinstance(value, bool))
+    return None if ok else f"{where}: expected {spec.__name__}"
+
+
+def restore_carried(run_dir: Path, data: object, progress: Progress, loaded: LoadedRecipe) -> Resumed:
+    """What the checkpoint carries for the resumed run's summary (``carried``: the reports of the tasks done and
+    the sim's truth of them), checked against the progress and the recipe: a print's report only when its print
+    is done, an inspection's only for an inspection done, once, of its kind, with what the summary's readers
+    take from it; else :class:`RunError`. A checkpoint that carries nothing (an older run's) carries nothing."""
+    resumed = Resumed(from_state="", faults=len(progress.faults))
+    if data is None:
+        return resumed
+
+    def bad(what: str) -> RunError:
+        return RunError(f"{run_dir}: damaged checkpoint (carried{what[:120]})")
+
+    if not isinstance(data, dict) or set(data) - {"print", "inspections", "sim_truth"}:
+        raise bad(": not the reports a run carries")
+    report, reports, truth = data.get("print"), data.get("inspections") or [], data.get("sim_truth") or {}
+    tasks = loaded.recipe.tasks
+    if report is not None and (not isinstance(report, dict) or not progress.printed_tasks):
+        raise bad(".print: not the report of a print done")
+    if not isinstance(reports, list) or not isinstance(truth, dict):
+        raise bad(": not the reports a run carries")
+    done = {i: tasks[i].inspect for i in progress.inspected_tasks if tasks[i].kind == "inspect"}
+    seen: set[int] = set()
+    for k, r in enumerate(reports):
+        i = r.get("task") if isinstance(r, dict) else None
+        if not isinstance(i, int) or isinstance(i, bool) or i in seen or i not in done:
+            raise bad(f".inspections[{k}]: not the report of an inspection done")
+        if problem := (None if r.get("inspect") == done[i] else ".inspect: not its task's") or _spec_problem(
+            r, _REPORTS[done[i]], ""
+        ):
+            raise bad(f".inspections[{k}]{problem}")
+        seen.add(i)
+    if set(truth) - set(CARRIED_TRUTH):
+        raise bad(".sim_truth: not the truth a run carries")
+    for key, spec in _PRINT_TRUTH.items():
+        if key in truth and (problem := _spec_problem(truth[key], spec, f".{key}")):
+            raise bad(f".sim_truth{problem}")
+    scored = truth.get("inspections", {})
+    if not isinstance(scored, dict):
+        raise bad(".sim_truth.inspections: expected an object")
+    for key, t in scored.items():
+        if not (key.isdigit() and int(key) in done):
+            raise bad(f".sim_truth.inspections.{key[:20]}: not an inspection done")
+        if problem := _spec_problem(t, _TRUTHS[done[int(key)]], ""):
+            raise bad(f".sim_truth.inspections.{key}{problem}")
+    resumed.print_report, resumed.inspection_reports, resumed.sim_truth = report, reports, truth
+    return resumed
 
 
 def run_robot(run_dir: str | Path) -> RobotURL:

@@ -1,10 +1,16 @@
 """Building the simulated world a recipe needs, from its cell profile and tasks.
 
-The sim lays out on each pickup zone enough parts for any order of picks (row filling can take every
-module short or every module long), in piles of one material; its camera is mounted a little off the
-cell profile's nominal mounting (a seeded error of about 1.5 mm and 0.5 degrees), as real mountings
-are, so the run must calibrate to place well. A printing cell gets its bed (with leftover strands of
-earlier prints); an inspection cell the tapes of its tape tasks and the draped parts of its fibre tasks.
+One world for any mix of tasks: the sim lays out on each pickup zone a pick task uses enough parts for any
+order of picks (row filling can take every module short or every module long), in piles of one material;
+a cell with a bed gets its bed (with leftover strands of earlier prints); tape tasks get their tapes and
+fibre tasks their draped parts, whatever else the cell has. Its camera is mounted a little off the cell
+profile's nominal mounting (a seeded error of about 1.5 mm and 0.5 degrees), as real mountings are, so the
+run must calibrate to place well.
+
+Each thing lies on its own surface: the table is the lowest of them (:func:`table_height`), a pickup zone
+or the assembly table above it stands on a fixture (a box named ``fixture_...``, never a part) whose top is
+its height, the bed is drawn at its own pose. The bed and the pickup zones are kept apart: a zone over the
+bed is refused (:class:`~drivers.world.scene.SceneError` naming both), never a pile laid on the bed.
 """
 
 from __future__ import annotations
@@ -12,24 +18,28 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
+import cv2
 import numpy as np
 
 from drivers.world.bed import PrintBed
 from drivers.world.faults import FaultPlan
 from drivers.world.layout import ZoneStock, pickup_piles
-from drivers.world.scene import Chessboard, Scene
+from drivers.world.scene import Box, Chessboard, Scene, SceneError
 from drivers.world.tape import SimTape, TapeDefect
 from drivers.world.textile import TextilePart, TextileScene, TextileSpec
 from drivers.world.world import SimTool, SimWorld
 from recipes.loader import LoadedRecipe
-from recipes.schema import FibreInspectTask, TapeInspectTask
-from vision.poses import invert, pose_from_xyzrpy
+from recipes.schema import CellProfile, FibreInspectTask, TapeInspectTask
+from vision.poses import invert, pose_from_xyzrpy, transform_points
 
 SPARE_PARTS = 1
+#: The colour of the fixtures the zones and the assembly table stand on (the table's, a shade lighter).
+STAND_RGB = (104, 106, 112)
 
 
 def stock(loaded: LoadedRecipe) -> list[ZoneStock]:
-    """Parts per zone and material the recipe may need, plus a spare of each."""
+    """Parts per zone and material the recipe's pick tasks may need, plus a spare of each (rows filled course
+    upon course: every course's)."""
     need: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     mats = {m.name: m for m in loaded.materials}
     for task in loaded.recipe.tasks:
@@ -39,7 +49,7 @@ def stock(loaded: LoadedRecipe) -> list[ZoneStock]:
             f = task.fill_rows
             for m in f.modules:
                 per_row = math.floor((f.row_length_mm + f.gap_mm) / (mats[m].length_mm + f.gap_mm))
-                need[task.zone][m] += per_row * f.rows
+                need[task.zone][m] += per_row * f.rows * f.courses
         else:
             for m in task.materials:
                 need[task.zone][m] += len(task.targets or [])
@@ -53,7 +63,14 @@ def stock(loaded: LoadedRecipe) -> list[ZoneStock]:
         }
         big = max(size[0] for size, _ in parts.values()) > 400  # boards lie on pallets, square to the zone
         out.append(
-            ZoneStock(area=tuple(zone.area), z=zone.z, parts=parts, max_stack=5, yaw_range_deg=4.0 if big else 90.0)
+            ZoneStock(
+                area=tuple(zone.area),
+                z=zone.z,
+                parts=parts,
+                max_stack=5,
+                yaw_range_deg=4.0 if big else 90.0,
+                name=zone.name,
+            )
         )
     return out
 
@@ -69,7 +86,9 @@ def mounting_error(seed: int) -> np.ndarray:
 
 
 def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
-    """The simulated world of a recipe's cell, laid out for its tasks (``seed``: layout, mounting error, noise)."""
+    """The simulated world of a recipe's cell, laid out for all its tasks (``seed``: layout, mounting error,
+    noise); a layout that cannot be made (a material larger than its zone, a zone over the bed) raises
+    :class:`~drivers.world.scene.SceneError` naming what."""
     p = loaded.profile
     tools = {
         t.name: SimTool(t.name, pose_from_xyzrpy(t.tcp), [tuple(c) for c in t.cups_mm], t.vacuum_output, t.vacuum_input)
@@ -83,41 +102,82 @@ def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
         cam_tool = tools[p.camera.tool]
         T_flange_cam = cam_tool.T_flange_tcp @ pose_from_xyzrpy(p.camera.T_tcp_cam) @ mounting_error(seed)
     board = Chessboard(tuple(p.chessboard.pattern), p.chessboard.square_mm, pose_from_xyzrpy(p.chessboard.pose))
-    inspections = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
-    parts = stock(loaded) if p.bed is None and not inspections else []
+    bed = None
+    if p.bed is not None:  # a printing cell: the bed, with leftover strands of earlier prints
+        bed = PrintBed(pose_from_xyzrpy(p.bed.pose), size_mm=tuple(p.bed.size), seed=seed)
+        keep_apart(bed, p)
+        bed.add_leftovers(6)
+    table_z = table_height(loaded)
+    boxes = pickup_piles(stock(loaded), seed) + stands(p, table_z)
     first = tools[p.tools[0].name]
     world = SimWorld(
-        scene=Scene(boxes=pickup_piles(parts, seed), chessboard=board, table_z=_table_z(loaded)),
+        scene=Scene(boxes=boxes, chessboard=board, table_z=table_z),
         tools=tools,
         T_flange_cam=np.asarray(T_flange_cam, float),
         T_base_flange=pose_from_xyzrpy(p.poses.home) @ invert(first.T_flange_tcp),
         active_tool=first.name,
         faults=faults,
     )
-    if p.bed is not None:  # a printing cell: the bed, with leftover strands of earlier prints
-        world.bed = PrintBed(pose_from_xyzrpy(p.bed.pose), size_mm=tuple(p.bed.size), seed=seed)
-        world.bed.add_leftovers(6)
-    elif inspections:
-        _lay_inspections(world, loaded, seed)
+    world.bed = bed
+    _lay_inspections(world, loaded, seed)
     return world
 
 
-def _table_z(loaded: LoadedRecipe) -> float:
-    """The height of the table the world stands on: the print bed's, the lowest tape path's, or the lowest
-    pickup zone's."""
+def table_height(loaded: LoadedRecipe) -> float:
+    """The height of the table the world stands on: the lowest surface anything of the cell lies on (its pickup
+    zones, its assembly table, the print bed, the tool under each tape a task scans); 0 when there is none.
+
+    A cell of one kind keeps the table it always had: a printing cell's is its bed's, a tape cell's its lowest
+    tape path's, a pick-and-place cell's its lowest pickup zone's (its assembly table being as high or higher).
+    """
     p = loaded.profile
+    heights = [z.z for z in p.pickup_zones]
+    if p.assembly is not None:
+        heights.append(p.assembly.z)
     if p.bed is not None:
-        return float(pose_from_xyzrpy(p.bed.pose)[2, 3])
-    inspections = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
-    if inspections:
-        tapes = [t for t in inspections if t.inspect == "tape"]
-        return min((min(q[2] for q in t.path) for t in tapes), default=0.0)
-    return min((z.z for z in p.pickup_zones), default=0.0)
+        heights.append(float(pose_from_xyzrpy(p.bed.pose)[2, 3]))
+    for t in loaded.recipe.tasks:
+        if t.kind == "inspect" and t.inspect == "tape":
+            heights.append(min(q[2] for q in t.path))
+    return float(min(heights, default=0.0))
+
+
+def stands(profile: CellProfile, table_z: float) -> list[Box]:
+    """Fixtures under the pickup zones and the assembly table that are higher than the table: a box over each
+    one's area from the table up to its height (named ``fixture_zone_<name>``, ``fixture_assembly``: fixtures are
+    never parts), so what lies there, and what is released there, rests at its height."""
+    surfaces = [(f"fixture_zone_{z.name}", z.area, z.z) for z in profile.pickup_zones]
+    if profile.assembly is not None:
+        surfaces.append(("fixture_assembly", profile.assembly.area, profile.assembly.z))
+    out = []
+    for name, (x0, y0, x1, y1), z in surfaces:
+        if z - table_z < 0.5 or x1 <= x0 or y1 <= y0:
+            continue
+        pose = pose_from_xyzrpy([(x0 + x1) / 2, (y0 + y1) / 2, table_z, 0.0, 0.0, 0.0])
+        out.append(Box((x1 - x0, y1 - y0, z - table_z), pose, STAND_RGB, None, name))
+    return out
+
+
+def keep_apart(bed: PrintBed, profile: CellProfile) -> None:
+    """Refuse a pickup zone whose area overlaps the bed's footprint (:class:`~drivers.world.scene.SceneError`
+    naming both): the sim never lays parts on the bed."""
+    w, h = bed.size_mm
+    corners = transform_points(bed.T_base_bed, np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0]], float))
+    footprint = np.ascontiguousarray(corners[:, :2], np.float32)
+    for zone in profile.pickup_zones:
+        x0, y0, x1, y1 = zone.area
+        area = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float32)
+        overlap, _ = cv2.intersectConvexConvex(area, footprint)
+        if overlap > 1.0:  # mm^2: touching edges are apart
+            raise SceneError(
+                f"pickup zone {zone.name!r} (area {list(zone.area)}) overlaps the print bed (its footprint "
+                f"{np.round(footprint, 1).tolist()}, {overlap:.0f} mm^2 shared): keep the zones off the bed"
+            )
 
 
 def _lay_inspections(world: SimWorld, loaded: LoadedRecipe, seed: int) -> None:
-    """Lay the recipe's inspected things in the world: a tape per tape inspection, the draped parts of the
-    fibre inspections."""
+    """Lay the recipe's inspected things in the world, whatever else it holds: a tape per tape inspection, the
+    draped parts of the fibre inspections."""
     tasks = [t for t in loaded.recipe.tasks if t.kind == "inspect"]
     world.tapes = [sim_tape(t, seed + k) for k, t in enumerate(t for t in tasks if t.inspect == "tape")]
     parts = [textile_part(t) for t in tasks if t.inspect == "fibre" and t.sim is not None]

@@ -3,7 +3,8 @@
 Written on the command line as ``--fault NAME[=VALUE][@N]`` (repeatable). ``@N`` is the N-th part
 (1-based: the part whose grasp is attempted N-th) or, for ``robot_disconnect``, the N-th motion:
 
-- ``missed_detection[=COUNT][@N]``: while part N is looked for, COUNT captures (default 99) see no parts;
+- ``missed_detection[=COUNT][@N]``: while part N is looked for, COUNT captures (default 99) see no parts
+  (captures that would see parts: a view of the chessboard alone is not one of them);
 - ``no_grip[=COUNT][@N]``: COUNT grasp attempts of part N (default 2) get no vacuum;
 - ``drop_part[@N]``: part N drops from the gripper on its way to the assembly;
 - ``robot_disconnect[@N]``: the connection to the robot drops at motion N (default 10).
@@ -45,6 +46,8 @@ DEFAULT_AT = {
     "extruder_disconnect": 100,
     "thermal_runaway": 100,
 }
+#: The faults whose VALUE is a COUNT (of captures, of grasp attempts): a whole number from 1.
+COUNTED = ("missed_detection", "no_grip")
 _RX = re.compile(r"^(?P<name>[a-z_]+)(?:=(?P<value>[0-9]+(?:\.[0-9]+)?))?(?:@(?P<at>[0-9]+))?$")
 
 
@@ -80,6 +83,8 @@ class FaultPlan:
                 )
             name = m["name"]
             value = float(m["value"]) if m["value"] else KNOWN[name]
+            if name in COUNTED and (value < 1 or value != int(value)):
+                raise FaultSpecError(f"--fault {spec!r}: {name}'s COUNT is a whole number from 1")
             if name == "under_extrusion" and not 0 < value < 1:
                 raise FaultSpecError(f"--fault {spec!r}: under_extrusion is the FRACTION missing, between 0 and 1")
             at = int(m["at"]) if m["at"] else DEFAULT_AT[name]

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from drivers.world.render import TOP_FACE, Render
-from drivers.world.scene import Box, Chessboard, Scene, material_color
+from drivers.world.scene import Box, Chessboard, Scene, SceneError, material_color
 from vision.camera import project
 from vision.poses import (
     axis_angle_difference_deg,
@@ -238,7 +238,8 @@ class ZoneStock:
     """What the sim lays out on one pickup zone: its area and height, and parts per material.
 
     Parts come in piles of one material, at most ``max_stack`` high, the piles laid out at random
-    (turned by up to ``yaw_range_deg``), each part of a pile a little off the one below it.
+    (turned by up to ``yaw_range_deg``), each part of a pile a little off the one below it. ``name`` is the
+    zone's, for the messages.
     """
 
     area: tuple[float, float, float, float]
@@ -246,13 +247,39 @@ class ZoneStock:
     parts: Mapping[str, tuple[tuple[float, float, float], int]]  # material -> (size, count)
     max_stack: int = 4
     yaw_range_deg: float = 90.0
+    name: str = ""
+
+    def label(self, index: int) -> str:
+        """How messages name the zone: by its name, or by its place in the list when it has none."""
+        return f"pickup zone {self.name!r}" if self.name else f"pickup zone {index}"
+
+    def check_fits(self, index: int = 0) -> None:
+        """Raise :class:`~drivers.world.scene.SceneError` naming the zone when a material cannot lie in its area:
+        longer or wider than the area along its sides (across them too when the parts may turn that far)."""
+        x0, y0, x1, y1 = self.area
+        dx, dy = x1 - x0, y1 - y0
+        if dx <= 0 or dy <= 0:
+            raise SceneError(f"{self.label(index)}: its area {list(self.area)} is empty (x_min, y_min, x_max, y_max)")
+        for m, ((length, width, _), _n) in self.parts.items():
+            straight = length <= dx and width <= dy
+            turned = self.yaw_range_deg >= 90.0 and length <= dy and width <= dx
+            if not (straight or turned):
+                raise SceneError(
+                    f"{self.label(index)}: a {m} ({length:g} x {width:g} mm) does not fit in its area "
+                    f"{list(self.area)} ({dx:g} x {dy:g} mm)"
+                )
 
 
 def pickup_piles(zones: Sequence[ZoneStock], seed: int) -> list[Box]:
-    """Every zone's parts in piles of one material laid out at random (seeded), named ``p000``, ``p001``..."""
+    """Every zone's parts in piles of one material laid out at random (seeded), named ``p000``, ``p001``...
+
+    A material that cannot lie in its zone, or piles that find no room there, raise
+    :class:`~drivers.world.scene.SceneError` naming the zone.
+    """
     boxes: list[Box] = []
     k = 0
     for zi, zone in enumerate(zones):
+        zone.check_fits(zi)
         rng = np.random.default_rng([seed, zi])
         piles: list[tuple[str, int]] = []
         for m, (_, n) in zone.parts.items():
@@ -276,7 +303,10 @@ def pickup_piles(zones: Sequence[ZoneStock], seed: int) -> list[Box]:
             if len(layout.boxes) == len(piles):
                 break
         else:
-            raise ValueError(f"pickup zone {zi}: no room for {len(piles)} piles in {zone.area}")
+            raise SceneError(
+                f"{zone.label(zi)}: no room for {len(piles)} piles of {', '.join(sorted(materials))} "
+                f"in its area {list(zone.area)}"
+            )
         for base, (m, height) in zip(layout.boxes, piles, strict=True):
             T = base.T_base_box
             yaw0 = yaw_deg(T)

@@ -87,9 +87,9 @@ def test_one_failed_grip_is_recovered(tmp_path):
 
 def test_missed_detections_move_on_then_fail_clearly(tmp_path):
     ctx, _, store = sim_cell(tmp_path, faults=["missed_detection=3@1"])
-    calibrate.run(ctx)  # the calibration capture is the first that sees no parts
-    assert pick.run(ctx) is Trigger.CHOSEN  # two overview captures saw nothing, the third did
-    assert len([e for e in events(store) if e["event"] == "no_match"]) == 2
+    calibrate.run(ctx)  # the chessboard alone in view: not one of the three captures that miss the parts
+    assert pick.run(ctx) is Trigger.CHOSEN  # three overview captures saw nothing, the fourth did
+    assert len([e for e in events(store) if e["event"] == "no_match"]) == 3
     ctx2, _, _ = sim_cell(tmp_path / "b", faults=["missed_detection@1"])
     calibrate.run(ctx2)
     with pytest.raises(RoutineError, match="no insulation found in pickup zone 'insulation_stock' after 4"):
@@ -117,6 +117,17 @@ def test_a_part_lost_on_the_way_is_an_error(tmp_path):
     with pytest.raises(RoutineError, match="lost on the way"):
         place.run(ctx)
     assert world.attached is None and ctx.progress.placements == []
+
+
+def test_a_place_the_robot_refuses_names_the_task_and_target_and_keeps_the_part_held(tmp_path):
+    ctx, world, _ = sim_cell(tmp_path)
+    calibrate.run(ctx)
+    pick.run(ctx)
+    verify.run(ctx)
+    ctx.robot.lo[0] = 800.0  # the cell's limits refuse the first target (x = 705), found only now
+    with pytest.raises(RoutineError, match=r"task 0 target 0: the insulation in hand cannot be placed: .* x = 705.0 mm is below the minimum 800"):
+        place.run(ctx)
+    assert world.attached is not None and ctx.progress.holding == "insulation" and ctx.progress.placements == []
 
 
 def test_tool_change_swaps_tool_and_tcp(tmp_path):
