@@ -466,7 +466,15 @@ def _check_toolpaths(recipe: Recipe, profile: CellProfile, path: Path, lines: di
                 polylines = toolpath_of(task, path)
             except RecipeError as exc:
                 problems += [
-                    q if q.file != str(file) or q.line else _problem(path, lines, loc, f"{q.file}: {q.message}")
+                    (
+                        Problem(
+                            q.file, q.line, _dotted(loc), q.message, q.column
+                        )  # the CSV's line, the field naming it
+                        if q.file == str(file) and q.line
+                        else q
+                        if q.file != str(file)
+                        else _problem(path, lines, loc, f"{q.file}: {q.message}")
+                    )
                     for q in exc.problems
                 ]
                 continue

@@ -126,9 +126,9 @@ def test_a_bad_row_of_a_toolpath_csv_stops_the_run_before_it_starts(tmp_path, ca
     )
     path = _write(tmp_path, text)
     assert main(["validate", str(path)]) == 2
-    assert f"{tmp_path / 'path.csv'}:4: x, y, z must be numbers" in capsys.readouterr().err
+    assert f"{tmp_path / 'path.csv'}:4: tasks[0].toolpath.csv: x, y, z must be numbers" in capsys.readouterr().err
     assert main(["run", str(path), "--sim", "--runs", str(tmp_path / "runs")]) == 2
-    assert "path.csv:4: x, y, z must be numbers" in capsys.readouterr().err
+    assert "path.csv:4: tasks[0].toolpath.csv: x, y, z must be numbers" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 
 
