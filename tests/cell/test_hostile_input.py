@@ -326,7 +326,8 @@ def test_what_the_refusals_say(capsys, tree, recipes):
     assert "more than 4000000" in err("fibre mesh too fine")
     # a CSV of the recipe's own folder is quoted, at most 40 characters of the bad line
     quoted = err("csv bad line quoted short")
-    assert "badline.csv:3: tasks[0].toolpath.csv: x, y, z must be numbers, got 'A,xyyyyy" in quoted and "y" * 60 not in quoted
+    assert "badline.csv:3: tasks[0].toolpath.csv: x, y, z must be numbers, got 'A,xyyyyy" in quoted
+    assert "y" * 60 not in quoted
     # one found through data_dirs is read, but its lines are not quoted
     assert "bad.csv:2: tasks[0].toolpath.csv: x, y, z must be numbers" in err("csv in data_dirs, bad line")
     assert "the line is not quoted" in err("csv in data_dirs, bad header")

@@ -125,7 +125,8 @@ def test_a_place_the_robot_refuses_names_the_task_and_target_and_keeps_the_part_
     pick.run(ctx)
     verify.run(ctx)
     ctx.robot.lo[0] = 800.0  # the cell's limits refuse the first target (x = 705), found only now
-    with pytest.raises(RoutineError, match=r"task 0 target 0: the insulation in hand cannot be placed: .* x = 705.0 mm is below the minimum 800"):
+    refused = r"task 0 target 0: the insulation in hand cannot be placed: .* x = 705.0 mm is below the minimum 800"
+    with pytest.raises(RoutineError, match=refused):
         place.run(ctx)
     assert world.attached is not None and ctx.progress.holding == "insulation" and ctx.progress.placements == []
 
