@@ -11,6 +11,7 @@ limit. It checks the geometry of the plan as well:
 - **units**: a part under 1 mm, or a target that lands in the assembly area only when read as metres or
   micrometres, is named as a units mistake (the recipe's lengths are millimetres);
 - **pickup zones**: every material of a task fits the zone it is picked from; no zone overlaps the print bed;
+- **tools**: every suction cup of a task's tool lies on the top face of each material it picks;
 - **targets**: every part's footprint lies in the assembly area; two parts planned in the same space
   (footprints that overlap in plan, at overlapping heights) are an error; a part planned above the table
   rests on parts planned before it (its centre over what they cover, at their top or one ``bed_joint_mm``
@@ -119,6 +120,7 @@ def check_plan(loaded: LoadedRecipe) -> list[Problem]:
     _check_profile_geometry(report, profile)
     _check_units(report, loaded)
     _check_zones(report, loaded)
+    _check_cups(report, loaded)
     _check_targets(report, loaded)
     _check_speeds(report, loaded)
     flange_cam = _flange_cam(report, loaded.profile, loaded.profile_path)
@@ -467,6 +469,29 @@ def _check_units(report: _Report, loaded: LoadedRecipe) -> None:
                         "are in millimetres",
                         kind="units",
                     )
+
+
+def _check_cups(report: _Report, loaded: LoadedRecipe) -> None:
+    """Every suction cup of a pick task's tool lies on the top face of each material it picks (the tool's x
+    along the part's length, as Verify grips): a cup past the edge holds no vacuum."""
+    tools = {t.name: t for t in loaded.profile.tools}
+    for i, task in enumerate(loaded.recipe.tasks):
+        if task.kind != "pick_place" or task.tool not in tools or tools[task.tool].kind != "vacuum":
+            continue
+        cups = np.asarray(tools[task.tool].cups_mm, float).reshape(-1, 2)
+        for j, name in enumerate(task.materials):
+            if name not in loaded.recipe.materials:
+                continue
+            m = loaded.material(name)
+            off = np.abs(cups) > np.array([m.length_mm, m.width_mm]) / 2.0 + 1e-9
+            if off.any():
+                k = int(np.flatnonzero(off.any(axis=1))[0])
+                report.add(
+                    "recipe",
+                    ("tasks", i, "materials", j),
+                    f"tool {task.tool!r} cannot hold a {name} ({m.length_mm:g} x {m.width_mm:g} mm): its cup at "
+                    f"{cups[k].tolist()} mm from the TCP lies past the part's edge (cups_mm in the cell profile)",
+                )
 
 
 def _check_zones(report: _Report, loaded: LoadedRecipe) -> None:

@@ -212,3 +212,15 @@ def test_an_air_run_of_a_refused_recipe_sends_the_robot_nothing(tmp_path, capsys
     assert main(["run", str(path), "--sim", "--robot", url, "--yes", "--runs", str(tmp_path / "runs")]) == 2
     assert "tasks[0].targets[2]" in capsys.readouterr().err
     assert server.requests == [] and server.moves == []
+
+
+def test_a_part_too_small_for_the_tools_cups_is_refused(tmp_path, capsys):
+    # the cladding tool's cups are 150 mm apart: a 100 mm tile leaves both past its edges, no vacuum would hold
+    path = _write(tmp_path, WALL.replace("[200, 100, 50]", "[100, 100, 10]"))
+    _refused(
+        tmp_path,
+        capsys,
+        path,
+        "8: tasks[0].materials[0]",
+        ["tool 'cladding_tool' cannot hold a brick (100 x 100 mm): its cup at [-75.0, 0.0] mm"],
+    )
