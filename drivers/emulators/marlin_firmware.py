@@ -1,8 +1,9 @@
 """An emulator of the extruder board's Marlin firmware on a pseudo-terminal, for tests and dry runs.
 
 The host driver opens :attr:`MarlinEmulator.device` (``/dev/pts/N``) with the real ``serial.Serial`` and
-speaks the real wire protocol. It was written from the protocol note ``notes/marlin.md`` (Marlin 2.1.2.x
-behaviour, stock Configuration.h values); no Marlin code was copied. Section numbers below are the note's.
+speaks the real wire protocol. It was written from a research note on the protocol (Marlin 2.1.2.x
+behaviour, stock Configuration.h values; section numbers below are the note's); no Marlin code was copied.
+The protocol as the project's host speaks it, with the firmware variants below, is ``docs/protocols/marlin.md``.
 
 What it reproduces:
 
@@ -50,10 +51,18 @@ What it reproduces:
   when ``banner=True``). Without ``emergency_parser`` M112/M108/M410 act when their (unnumbered) line is
   read, so not during a blocking command; with it they act as their bytes arrive (``N12 M112`` too).
 
+Firmware variants (constructor options, see :class:`MarlinEmulator`): ``ok_before_output`` (the ``ok`` before a
+command's output and before its wait, as Repetier and OctoPrint's ``okBeforeCommandOutput``), ``report_style``
+(reports without a target: ``"marlin1"`` M109 progress lines, ``"repetier"`` everywhere, with ``TargetExtr0:``
+lines), ``halt_style`` (Repetier's ``fatal:``, Klipper's ``!!``), ``enforce_baud`` (a USB-serial bridge: the
+wrong baud rate garbles both ways), ``busy_interval_s=0`` (silent M400, M109 and full planner),
+``ok_after_resend``, ``ignore_repeats``, ``advanced_ok``, ``emergency_parser``.
+
 Faults (:meth:`MarlinEmulator.inject`): ``corrupt``, ``lose``, ``reset``, ``thermal_runaway``, ``mintemp``,
-``maxtemp``, ``busy``, ``silence``, ``garbage``, plus ``heater_failure`` (the heater cartridge dies and the
-modelled protections catch it), ``thermocouple_open`` (``Error:Temp measurement error! MAX31855 Fault: (1)
->> Open Circuit``, then MAXTEMP) and ``repair`` (ends the physical faults). See :meth:`~MarlinEmulator.inject`.
+``maxtemp``, ``busy``, ``silence``, ``garbage``, ``flood`` (a stream of random bytes), plus ``heater_failure``
+(the heater cartridge dies and the modelled protections catch it), ``thermocouple_open`` (``Error:Temp
+measurement error! MAX31855 Fault: (1) >> Open Circuit``, then MAXTEMP) and ``repair`` (ends the physical
+faults). See :meth:`~MarlinEmulator.inject`.
 
 Time: the firmware's clock runs ``1 / time_scale`` times faster than the wall clock; heating, moves, dwells,
 the busy and report intervals and the protections all live on it. With ``time_scale=0`` that clock stands
@@ -68,7 +77,8 @@ PID: full power below the target, exactly the holding power at it (``@:`` = ``12
 
 Left out: acceleration and kinematics (a move takes length / feed rate), a bed, more hotends, SD cards,
 M0/M1 and host prompts, the old "Stopped"/M999 state, ``\\`` escapes, ``wait`` pings, stepper and hotend
-idle timeouts, M110 without N reporting ``Line:`` (2.1.3+), sensor noise, baud-rate mismatches.
+idle timeouts, M110 without N reporting ``Line:`` (2.1.3+), sensor noise; a halted Repetier or Klipper
+board is as silent as a halted Marlin.
 
 Run it::
 
@@ -83,13 +93,17 @@ It prints ``device /dev/pts/N`` once the pty exists and runs until SIGINT or SIG
 from __future__ import annotations
 
 import argparse
+import array
 import contextlib
+import fcntl
 import logging
 import math
 import os
+import random
 import re
 import select
 import sys
+import termios
 import threading
 import time
 import tty
@@ -109,6 +123,8 @@ __all__ = [
     "MarlinEmulator",
     "banner_lines",
     "checksum",
+    "garble",
+    "host_baud",
     "main",
     "numbered",
 ]
@@ -152,9 +168,22 @@ COLD_EXTRUSION_LINE = "echo: cold extrusion prevented"
 LONG_EXTRUSION_LINE = "echo: too long extrusion prevented"
 M112_LINE = "echo:M112 Shutdown"
 MAX31855_OPEN_LINE = "Error:Temp measurement error! MAX31855 Fault: (1) >> Open Circuit"
+REPETIER_FATAL = (
+    "fatal:{reason} - Printer stopped and heaters disabled due to this error. Fix error and restart with M999."
+)
+KLIPPER_SHUTDOWN = {  # what Klipper says for the halts the model has
+    "Thermal Runaway": "Heater extruder not heating at expected rate",
+    "Heating failed": "Heater extruder not heating at expected rate",
+    "MAXTEMP triggered": "ADC out of range",
+    "MINTEMP triggered": "ADC out of range",
+    "M112 Shutdown": "Shutdown due to M112 command",
+}
+KLIPPER_STATE_LINE = "// Klipper state: Shutdown"
+REPORT_STYLES = ("marlin", "marlin1", "repetier")
+HALT_STYLES = ("marlin", "repetier", "klipper")
 GARBAGE = b"\xfe\x00\x91\xff\xc3(\xa0\x7f~\x1b\x8a\xf0\xed\n"
 FAULTS = frozenset(
-    {"corrupt", "lose", "reset", "thermal_runaway", "mintemp", "maxtemp", "busy", "silence", "garbage"}
+    {"corrupt", "lose", "reset", "thermal_runaway", "mintemp", "maxtemp", "busy", "silence", "garbage", "flood"}
     | {"heater_failure", "thermocouple_open", "repair"}
 )
 _FAULT_KW: dict[str, dict[str, object]] = {
@@ -167,6 +196,7 @@ _FAULT_KW: dict[str, dict[str, object]] = {
     "busy": {"seconds": 6.0},
     "silence": {"seconds": 2.0},
     "garbage": {"data": GARBAGE},
+    "flood": {"seconds": 2.0, "bytes_per_s": 11520.0},
     "heater_failure": {},
     "thermocouple_open": {},
     "repair": {},
@@ -248,6 +278,41 @@ def banner_lines(reason: str = "power") -> list[str]:
     ]
 
 
+_TCGETS2 = 0x802C542A  # Linux on x86, ARM and RISC-V: struct termios2 with the speeds in hertz
+
+
+def host_baud(fd: int) -> int | None:
+    """The baud rate the host set on the pty whose master is ``fd`` (None when it cannot be read).
+
+    A pty keeps one set of terminal settings, the slave's, and the master's ioctls read them, so the
+    board's end sees what ``serial.Serial(..., baudrate)`` asked for, 250000 included.
+    """
+    buf = array.array("I", [0] * 16)  # struct termios2 is 44 bytes: 4 flags, c_line, 19 c_cc, 2 speeds
+    try:
+        fcntl.ioctl(fd, _TCGETS2, buf)
+        return int(buf[10])  # c_ospeed
+    except OSError:
+        pass
+    try:
+        code = termios.tcgetattr(fd)[5]
+    except termios.error:
+        return None
+    rates = {getattr(termios, n): int(n[1:]) for n in dir(termios) if n.startswith("B") and n[1:].isdigit()}
+    return rates.get(code)
+
+
+def garble(data: bytes) -> bytes:
+    """``data`` as the other end of a serial line at the wrong baud rate gets it: noise, line ends kept.
+
+    Every byte but ``\\n`` and ``\\r`` becomes a byte with the high bit set (framing errors read as
+    garbage), so neither end sees a line it understands.
+
+    >>> garble(b"ok\\n")
+    b'\\x96\\x82\\n'
+    """
+    return bytes(b if b in (10, 13) else 0x80 | ((b * 37 + 11) & 0x7F) for b in data)
+
+
 def _strtol(data: bytes) -> int:
     """C ``strtol(s, nullptr, 10)``: the leading integer, 0 if there is none."""
     m = _STRTOL.match(data)
@@ -299,6 +364,19 @@ class MarlinEmulator:
     - ``baud``: informational (meaningless on a pty, as over USB-CDC).
     - ``emergency_parser``, ``ok_after_resend``, ``ignore_repeats``, ``advanced_ok``: firmware build variants.
     - ``rx_buffer_bytes``: the RX ring buffer (128 on AVR); ``None`` = a flow-controlled link.
+    - ``ok_before_output``: the ``ok`` goes out as a command is taken, before it runs and before its output
+      (Repetier, OctoPrint's ``okBeforeCommandOutput``): ``ok`` then `` T:.. /.. @:..`` for M105, and the
+      ``ok`` of M109 and M400 before their wait.
+    - ``report_style``: ``"marlin"`` (`` T:22.00 /0.00 @:0``), ``"marlin1"`` (M109 progress ``T:150.0 E:0 W:?``
+      without the target, as old Marlin and its forks print it), ``"repetier"`` (no target in any report,
+      ``TargetExtr0:<t>`` after M104 and M109, M109 progress ``T:150.00 E:0 W:?``).
+    - ``halt_style``: how a halt is printed: ``"marlin"`` (``Error:<why>, system stopped!``, the LCD line,
+      ``Error:Printer halted. kill() called!``), ``"repetier"`` (``fatal:<why> - Printer stopped and heaters
+      disabled...``), ``"klipper"`` (``!! <Klipper's words>``, ``// Klipper state: Shutdown``).
+    - ``enforce_baud``: a board behind a USB-serial bridge (FTDI, 16U2): when the host opened the pty at
+      another rate than ``baud``, both directions are garbled (:func:`garble`).
+
+    Silent blocking commands (no keep-alives during M400, M109 or a full planner) are ``busy_interval_s=0``.
 
     State written by the emulator thread, readable at any time: :attr:`hotend_c` (what the sensor reads),
     :attr:`target_c`, :attr:`heater_pwm`, :attr:`e_mm` (logical E position), :attr:`relative_e`,
@@ -307,7 +385,8 @@ class MarlinEmulator:
     :attr:`executed` (every command executed, without N and checksum), :attr:`sent` (every line written),
     :attr:`halted`, :attr:`halt_reason` (``"Thermal Runaway"``, ``"MAXTEMP triggered"``, ``"MINTEMP
     triggered"``, ``"Heating failed"`` or ``"M112 Shutdown"``), :attr:`connected` (the host has the port
-    open), :attr:`boots` (banners printed) and :attr:`rx_dropped` (bytes lost to RX overflow).
+    open), :attr:`boots` (banners printed), :attr:`rx_dropped` (bytes lost to RX overflow) and
+    :attr:`garbled_bytes` (bytes garbled by a baud-rate mismatch, both ways).
     """
 
     def __init__(
@@ -329,6 +408,10 @@ class MarlinEmulator:
         ignore_repeats: bool = False,
         advanced_ok: bool = False,
         rx_buffer_bytes: int | None = 128,
+        ok_before_output: bool = False,
+        report_style: str = "marlin",
+        halt_style: str = "marlin",
+        enforce_baud: bool = False,
     ) -> None:
         _check_settings(
             {
@@ -345,6 +428,10 @@ class MarlinEmulator:
             baud=baud,
             rx_buffer_bytes=rx_buffer_bytes,
         )
+        if report_style not in REPORT_STYLES:
+            raise ValueError(f"report_style must be one of {', '.join(REPORT_STYLES)}, got {report_style!r}")
+        if halt_style not in HALT_STYLES:
+            raise ValueError(f"halt_style must be one of {', '.join(HALT_STYLES)}, got {halt_style!r}")
         self.time_scale = float(time_scale)
         self.ambient_c = float(ambient_c)
         self.heat_rate_c_s = float(heat_rate_c_s)
@@ -361,6 +448,10 @@ class MarlinEmulator:
         self.ignore_repeats = ignore_repeats
         self.advanced_ok = advanced_ok
         self.rx_buffer_bytes = rx_buffer_bytes
+        self.ok_before_output = ok_before_output
+        self.report_style = report_style
+        self.halt_style = halt_style
+        self.enforce_baud = enforce_baud
         self._init_records()
         self._init_thread()
         self._init_world()
@@ -379,6 +470,7 @@ class MarlinEmulator:
         self.connected = False
         self.boots = 0
         self.rx_dropped = 0
+        self.garbled_bytes = 0
         self.feed_mm_total = 0.0
         self.hotend_c = self.ambient_c
         self.heater_pwm = 0
@@ -484,6 +576,9 @@ class MarlinEmulator:
         - ``silence`` (``seconds=2``): the board stalls for ``seconds`` of wall time: no output and no
           processing (received bytes wait in the RX buffer), then it carries on.
         - ``garbage`` (``data=GARBAGE``): line noise on the wire, at once.
+        - ``flood`` (``seconds=2``, ``bytes_per_s=11520``): random bytes (newlines among them) for ``seconds`` of
+          wall time, as a board on the wrong baud rate or with a broken UART sends; the board is stalled
+          meanwhile (received bytes wait in the RX buffer).
         """
         if fault not in FAULTS:
             raise ValueError(f"unknown fault {fault!r}; expected one of {', '.join(sorted(FAULTS))}")
@@ -744,6 +839,9 @@ class MarlinEmulator:
                 return
             if not data:
                 return
+            if self._baud_mismatch():
+                data = garble(data)
+                self.garbled_bytes += len(data)
             self._receive(data)
             if not blocked:
                 return
@@ -795,9 +893,18 @@ class MarlinEmulator:
         self.sent.append(line)
         self._write((line + "\n").encode("latin-1", "replace"))
 
+    def _baud_mismatch(self) -> bool:
+        if not self.enforce_baud or self._master is None:
+            return False
+        rate = host_baud(self._master)
+        return rate is not None and rate != self.baud
+
     def _write(self, data: bytes) -> None:
         if not self.connected or self._master is None:
             return  # nobody is listening: the line is lost
+        if self._baud_mismatch():
+            data = garble(data)
+            self.garbled_bytes += len(data)
         view = memoryview(data)
         stall_since: float | None = None
         while view:
@@ -854,6 +961,8 @@ class MarlinEmulator:
             self._busy_faults.append(float(args["seconds"]))
         elif fault == "silence":
             self._silence(float(args["seconds"]))
+        elif fault == "flood":
+            self._flood(float(args["seconds"]), float(args["bytes_per_s"]))  # type: ignore[arg-type]
         elif fault == "garbage":
             data = bytes(args["data"])  # type: ignore[arg-type]
             _log.debug("< %r", data)
@@ -869,6 +978,29 @@ class MarlinEmulator:
             while (left := deadline - time.monotonic()) > 0:
                 self._check_stop()
                 self._io(min(left, 0.02))
+        finally:
+            self._in_wait = was_waiting
+
+    def _flood(self, seconds: float, bytes_per_s: float) -> None:
+        """Random bytes on the wire for ``seconds`` of wall time (newlines among them), the board stalled."""
+        rng = random.Random(0xF100D)
+        deadline = time.monotonic() + seconds
+        was_waiting, self._in_wait = self._in_wait, True
+        last = time.monotonic()
+        owed = 0.0
+        try:
+            while (now := time.monotonic()) < deadline:
+                self._check_stop()
+                owed += (now - last) * bytes_per_s
+                last = now
+                if not self.connected:
+                    owed = 0.0  # nobody listens: nothing piles up
+                elif owed >= 1:
+                    data = rng.randbytes(int(owed))
+                    _log.debug("< %d bytes of noise", len(data))
+                    self._write(data)
+                    owed -= len(data)
+                self._io(min(deadline - now, 0.01))
         finally:
             self._in_wait = was_waiting
 
@@ -1022,12 +1154,18 @@ class MarlinEmulator:
         self._watch_next = self._watch_target = None
         self._update_reading()
         _log.warning("board halted: %s", reason)
-        if lcd is None:
-            self._emit(M112_LINE)
+        if self.halt_style == "repetier":
+            self._emit(REPETIER_FATAL.format(reason=reason))
+        elif self.halt_style == "klipper":
+            self._emit(f"!! {KLIPPER_SHUTDOWN.get(reason, reason)}")
+            self._emit(KLIPPER_STATE_LINE)
         else:
-            self._emit(f"Error:{reason}, system stopped! Heater_ID: 0")
-            self._emit(f"echo:{lcd}")
-        self._emit(HALT_LINE)
+            if lcd is None:
+                self._emit(M112_LINE)
+            else:
+                self._emit(f"Error:{reason}, system stopped! Heater_ID: 0")
+                self._emit(f"echo:{lcd}")
+            self._emit(HALT_LINE)
         raise _Killed
 
     def _periodic(self) -> None:
@@ -1040,6 +1178,8 @@ class MarlinEmulator:
             self._emit(BUSY_LINE)
 
     def _temps(self) -> str:
+        if self.report_style == "repetier":
+            return f"T:{self.hotend_c:.2f} @:{self.heater_pwm}"
         return f"T:{self.hotend_c:.2f} /{self.target_c:.2f} @:{self.heater_pwm}"
 
     # -- the serial reader (queue.cpp) ---------------------------------------------------------------------------------
@@ -1154,6 +1294,8 @@ class MarlinEmulator:
     # -- execution -----------------------------------------------------------------------------------------------------
     def _execute(self, command: _Command) -> None:
         self.executed.append(command.text)
+        if self.ok_before_output:
+            self._emit(self._ok_line(command))  # taken: acknowledged before it runs
         self._in_handler = True
         self._next_busy = self._now() + self._keepalive_s
         try:
@@ -1164,7 +1306,11 @@ class MarlinEmulator:
             reply = self._dispatch(command.text)
         finally:
             self._in_handler = False
-        self._emit(reply if reply is not None else self._ok_line(command))
+        if self.ok_before_output:
+            if reply is not None:
+                self._emit(reply.removeprefix(OK))  # the report, after the ok
+        else:
+            self._emit(reply if reply is not None else self._ok_line(command))
 
     def _dispatch(self, text: str) -> str | None:
         """Run one command; returns the line that replaces the plain ``ok``, if any."""
@@ -1299,6 +1445,11 @@ class MarlinEmulator:
             return
         if p.get("S") is not None:
             self._set_target(p["S"])  # type: ignore[arg-type]
+            self._announce_target()
+
+    def _announce_target(self) -> None:
+        if self.report_style == "repetier":
+            self._emit(f"TargetExtr0:{self.target_c:g}")
 
     def _m105(self, p: dict[str, float | None]) -> str | None:
         if self._bad_extruder(105, p):
@@ -1325,6 +1476,7 @@ class MarlinEmulator:
         if value is None:
             return
         self._set_target(value)
+        self._announce_target()
         if no_wait_for_cooling and not self.target_c > self.hotend_c:
             return  # already there or hotter: M109 S does not wait for cooling
         self._wait_for_hotend()
@@ -1345,7 +1497,7 @@ class MarlinEmulator:
                 now = self._now()
                 if now >= next_report - EPS:
                     next_report = now + 1.0
-                    line = " " + self._temps()
+                    line = self._progress_line()
                     if self.residency_s > 0:
                         if residency_start is None:
                             line += " W:?"
@@ -1382,6 +1534,14 @@ class MarlinEmulator:
             self._in_wait = False
             self._autoreport_paused = False
             self._wait_for_heatup = False
+
+    def _progress_line(self) -> str:
+        """M109's report of each second, before its ``W:`` part."""
+        if self.report_style == "marlin1":
+            return f"T:{self.hotend_c:.1f} E:0"
+        if self.report_style == "repetier":
+            return f"T:{self.hotend_c:.2f} E:0"
+        return " " + self._temps()
 
     def _m110(self, p: dict[str, float | None]) -> None:
         if p.get("N") is not None:
@@ -1484,6 +1644,11 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-scale", type=float, default=1.0, help="wall seconds per firmware second (0 = instant)")
     parser.add_argument("--no-banner", action="store_true", help="a board that does not reset when the port opens")
     parser.add_argument("--emergency-parser", action="store_true", help="build with EMERGENCY_PARSER")
+    parser.add_argument("--ok-before-output", action="store_true", help="ok before a command's output (Repetier)")
+    parser.add_argument("--report-style", choices=REPORT_STYLES, default="marlin", help="temperature report format")
+    parser.add_argument("--halt-style", choices=HALT_STYLES, default="marlin", help="how a halt is printed")
+    parser.add_argument("--baud", type=int, default=115200, help="the board's baud rate (with --enforce-baud)")
+    parser.add_argument("--enforce-baud", action="store_true", help="garble both ways when the host's rate differs")
     parser.add_argument("--link", help="also make this symlink to the pty (removed on exit)")
 
 
@@ -1503,7 +1668,14 @@ class _Served:
 
 def _start(args: argparse.Namespace) -> _Served:
     emulator = MarlinEmulator(
-        time_scale=args.time_scale, banner=not args.no_banner, emergency_parser=args.emergency_parser
+        time_scale=args.time_scale,
+        banner=not args.no_banner,
+        emergency_parser=args.emergency_parser,
+        ok_before_output=args.ok_before_output,
+        report_style=args.report_style,
+        halt_style=args.halt_style,
+        baud=args.baud,
+        enforce_baud=args.enforce_baud,
     ).start()
     served = _Served(emulator, args.link)
     if args.link:

@@ -1,10 +1,13 @@
 """MarlinExtruder against the Marlin firmware emulator on a pty, through the real ``serial.Serial``.
 
-The protocol is the one of ``../shared/notes/marlin.md``; every wait in here has a timeout.
+The protocol is the one of ``docs/protocols/marlin.md`` (its firmware variants are the emulator's options
+here, and OctoPrint's virtual printer in ``test_octoprint_virtual_printer.py``); every wait in here has a
+timeout.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import socket
 import threading
@@ -184,7 +187,13 @@ def test_temperature_reports_are_parsed_strictly():
     assert parse_temperatures(" T:200.02 /200.00 @:64 W:?") == (200.02, 200.0)
     assert parse_temperatures("ok T:25.0/0.0") == (25.0, 0.0)
     assert parse_temperatures("ok T0:25.0 /0.0 B:60.0 /60.0") == (25.0, 0.0)
-    for bad in ("ok", "ok T:", "ok T:twenty /0.00", "ok T:22.00", "ok T:22.00 /", "ok T:nan /0", "ok B:60 /60"):
+    assert parse_temperatures("T:21.30/ 0.00 B:21.30/ 0.00 @:64") == (21.3, 0.0)  # OctoPrint's virtual printer
+    assert parse_temperatures("ok T:50.0 /60.0 T0:21.0 /0.0 T1:50.0 /60.0 B:20 /0") == (21.0, 0.0)  # T0 is ours
+    # without a target: Repetier's reports, the M109 progress lines of Marlin-likes
+    assert parse_temperatures("ok T:22.00") == (22.0, None)
+    assert parse_temperatures("T:150.0 E:0 W:?") == (150.0, None)
+    assert parse_temperatures("ok T:21.30 B:21.30 @:64") == (21.3, None)
+    for bad in ("ok", "ok T:", "ok T:twenty /0.00", "ok T:22.00 /", "ok T:nan /0", "ok B:60 /60", "TargetExtr0:200"):
         assert parse_temperatures(bad) is None, bad
 
 
@@ -193,11 +202,11 @@ Script = Callable[[str], list[str]]
 
 @pytest.fixture
 def scripted() -> Iterator[Callable[[Script], MarlinExtruder]]:
-    """``scripted(answer)``: a connected driver on ``socket://`` to a board that answers each wire line with
-    ``answer(wire_line)`` (for the firmware variants the emulator does not play)."""
+    """``scripted(answer, connect=True, **driver)``: a driver on ``socket://`` to a board that answers each wire
+    line with ``answer(wire_line)`` (for the firmware variants the emulator does not play)."""
     servers: list[tuple[socket.socket, threading.Thread, MarlinExtruder]] = []
 
-    def make(answer: Script) -> MarlinExtruder:
+    def make(answer: Script, connect: bool = True, **driver: object) -> MarlinExtruder:
         server = socket.create_server(("127.0.0.1", 0))
         server.settimeout(5.0)
 
@@ -211,9 +220,11 @@ def scripted() -> Iterator[Callable[[Script], MarlinExtruder]]:
 
         thread = threading.Thread(target=serve, daemon=True)
         thread.start()
-        ext = MarlinExtruder(f"socket://127.0.0.1:{server.getsockname()[1]}", reply_timeout_s=3.0, boot_timeout_s=0)
+        url = f"socket://127.0.0.1:{server.getsockname()[1]}"
+        ext = MarlinExtruder(url, **{"reply_timeout_s": 3.0, "boot_timeout_s": 0, **driver})  # type: ignore[arg-type]
         servers.append((server, thread, ext))
-        ext.connect()
+        if connect:
+            ext.connect()
         return ext
 
     yield make
@@ -514,3 +525,235 @@ def test_safe_off_does_not_raise_once_the_port_is_gone(rig):
     with pytest.raises(ConnectionLost):
         ext.temperature()
     ext.safe_off()  # no link at all now
+
+
+# -- firmware variants (docs/protocols/marlin.md, section 12) ----------------------------------------------------------
+
+
+def test_a_firmware_that_sends_ok_before_the_output_loses_nothing(rig):
+    emu, ext = rig(ok_before_output=True, time_scale=0.02, min_extrude_temp_c=0.0)
+    assert "ok\n T:22.00 /0.00 @:0" in "\n".join(emu.sent)  # the ok first, the report after it
+    assert ext.ok_before_output
+    assert ext.firmware.startswith("FIRMWARE_NAME:Marlin ") and ext.capabilities["THERMAL_PROTECTION"]
+    assert ext.last_temperature_c == (22.0, 0.0)
+    reports: list[tuple[float, float]] = []
+    ext.set_temperature(100, wait=True, timeout_s=10, progress=lambda c, t: reports.append((c, t)))
+    assert emu.hotend_c == pytest.approx(100.0, abs=0.01)  # M109's ok came before its wait: the wait was waited for
+    assert len(reports) > 5 and reports[-1] == (100.0, 100.0)
+    assert ext.temperature() == (100.0, 100.0)
+    ext.feed(20, 20)  # 1 s of firmware time, 20 ms of wall time
+    ext.wait_idle(timeout_s=5)  # M400's ok comes before its wait: the M105 after it comes after the moves
+    assert emu.feed_mm_total == pytest.approx(20.0)
+
+
+@pytest.mark.parametrize("style", ["marlin1", "repetier"])
+def test_reports_without_a_target_connect_and_report_heat_up_progress_as_it_comes(rig, style):
+    emu, ext = rig(report_style=style, time_scale=0.02)  # M109 to 200 degC: about 0.5 s of wall time
+    current, target = ext.temperature()
+    assert current == 22.0
+    assert math.isnan(target) if style == "repetier" else target == 0.0  # Repetier's reports name no target
+    times: list[float] = []
+    reports: list[tuple[float, float]] = []
+
+    def progress(c: float, t: float) -> None:
+        times.append(time.monotonic())
+        reports.append((c, t))
+
+    ext.set_temperature(200, wait=True, timeout_s=10, progress=progress)
+    progress_lines = [line for line in emu.sent if line.startswith("T:") and " E:0" in line]
+    assert len(progress_lines) > 10  # `T:150.0 E:0 W:?`: no target in them
+    assert len(reports) >= len(progress_lines) and all(t == 200.0 for _, t in reports)
+    assert [c for c, _ in reports] == sorted(c for c, _ in reports) and reports[0][0] < 30.0
+    assert times[len(times) // 2] < times[-1] - 0.1  # reported while M109 waited, not all at its end
+    assert ext.temperature() == (200.0, 200.0)
+    if style == "repetier":
+        assert "TargetExtr0:200" in emu.sent
+
+
+def test_wait_idle_waits_through_a_silent_m400_for_the_queued_feed(rig):
+    """No keep-alives during M400 (``busy_interval_s=0``): silence is expected as long as the feed runs."""
+    emu, ext = rig(time_scale=0.05, busy_interval_s=0.0, min_extrude_temp_c=0.0, driver={"reply_timeout_s": 0.2})
+    ext.feed(30, 1)  # 30 s of firmware time, 1.5 s of wall time: far more than twice the reply timeout
+    start = time.monotonic()
+    ext.wait_idle(timeout_s=20)
+    assert time.monotonic() - start > 1.0
+    assert emu.feed_mm_total == pytest.approx(30.0)
+    assert emu.executed[-1] == "M400"  # no probe was needed
+    ext.feed(30, 1)
+    start = time.monotonic()
+    with pytest.raises(DriverTimeout, match=r"did not finish within 0\.5 s \(M400 still pending; about 29\.\d s"):
+        ext.wait_idle(timeout_s=0.5)  # the caller's timeout, not the reply timeout's
+    assert 0.45 < time.monotonic() - start < 0.9
+    assert ext.temperature() == (22.0, 0.0)  # the late ok of M400 is matched first: no timeout either
+    assert emu.feed_mm_total == pytest.approx(60.0)
+
+
+def test_a_board_silent_beyond_the_queued_feed_is_probed_then_a_timeout(rig):
+    emu, ext = rig(time_scale=0.05, busy_interval_s=0.0, min_extrude_temp_c=0.0, driver={"reply_timeout_s": 0.2})
+    ext.feed(2, 2)  # 1 s of firmware time, 50 ms of wall time; the driver expects at most 2 s of it
+    emu.inject("silence", seconds=4.0)  # then the board stalls
+    start = time.monotonic()
+    with pytest.raises(DriverTimeout, match="nor to an M105 probe"):
+        ext.wait_idle(timeout_s=60)
+    assert 2.0 < time.monotonic() - start < 3.5  # the feed's time (twice its rate's), then the probe's
+
+
+@pytest.mark.parametrize(
+    ("style", "words"),
+    [
+        ("marlin", r"Thermal Runaway, system stopped!"),
+        ("repetier", r"fatal:Thermal Runaway - Printer stopped and heaters disabled"),
+        ("klipper", r"Heater extruder not heating at expected rate"),
+    ],
+)
+def test_halts_of_marlin_repetier_and_klipper_are_device_halted_with_the_firmwares_words(rig, style, words):
+    emu, ext = rig(halt_style=style, min_extrude_temp_c=0.0)
+    ext.set_temperature(200, wait=True, timeout_s=5)
+    emu.inject("thermal_runaway")
+    wait_for(lambda: emu.halted)
+    with pytest.raises(DeviceHalted, match=words):
+        ext.feed(5, 5)
+    assert ext.fed_mm_total == 0.0  # the feed is not counted as done
+    with pytest.raises(DeviceHalted, match=words):
+        ext.temperature()
+    ext.safe_off()
+    assert "> M104 S0" in ext.log  # sent after a halt too: a Repetier or Klipper board may not have switched off
+
+
+def test_a_wrong_baud_rate_is_a_clear_error_within_the_reply_timeout(rig):
+    emu, ext = rig(
+        connect=False, baud=250000, enforce_baud=True, driver={"reply_timeout_s": 0.5, "boot_timeout_s": 2.0}
+    )
+    start = time.monotonic()
+    with pytest.raises(ProtocolError, match=r"no Marlin reply at 115200 baud on /dev/pts/\d+ .*is the baud rate right"):
+        ext.connect()
+    assert time.monotonic() - start < 1.0
+    assert emu.garbled_bytes > 0  # the board never understood a line either: all it ran is junk
+    assert not any(c[:1].isascii() for c in emu.executed) and emu.target_c == 0.0
+    time.sleep(0.1)  # so that the board sees the port closed: the next open resets it
+    good = MarlinExtruder(emu.device, baud=250000, **FAST_DRIVER)
+    try:
+        good.connect()
+        assert good.banner_seen and good.temperature() == (22.0, 0.0)
+    finally:
+        good.close()
+
+
+def test_a_flood_of_bytes_at_connect_is_a_clear_error_and_says_the_heater_could_not_be_switched_off(rig):
+    emu, first = rig(banner=False, driver={"boot_timeout_s": 0.2})
+    first.set_temperature(200)  # an earlier session left a target
+    first.close()
+    emu.inject("flood", seconds=5.0)
+    ext = MarlinExtruder(emu.device, reply_timeout_s=0.5, boot_timeout_s=0.2)
+    start = time.monotonic()
+    try:
+        with pytest.raises(ProtocolError, match="bytes of noise: is the baud rate right") as err:
+            ext.connect()
+    finally:
+        ext.close()
+    assert time.monotonic() - start < 1.5
+    assert "the heater could not be switched off" in str(err.value)
+    assert emu.target_c == 200.0  # as the error says
+
+
+def test_a_flood_mid_session_is_a_protocol_error_then_the_session_goes_on(rig):
+    emu, ext = rig(driver={"reply_timeout_s": 0.5})
+    ext.set_temperature(150)
+    emu.inject("flood", seconds=1.5)
+    start = time.monotonic()
+    with pytest.raises(ProtocolError, match="noise"):
+        ext.temperature()
+    assert time.monotonic() - start < 1.0
+    time.sleep(1.2)  # the flood ends
+    ext.safe_off()
+    assert emu.target_c == 0.0
+    assert ext.temperature() == (22.0, 0.0)
+
+
+def test_a_failed_handshake_switches_the_heater_off_and_says_so(scripted):
+    seen: list[str] = []
+
+    def answer(wire: str) -> list[str]:
+        seen.append(wire)
+        return ["ok T:twenty /0.00 @:0" if " M105*" in wire else "ok"]
+
+    ext = scripted(answer, connect=False)
+    with pytest.raises(ProtocolError, match=r"does not parse; the heater was switched off \(M104 S0 acknowledged\)"):
+        ext.connect()
+    assert seen[-1] == numbered(4, "M104 S0")
+
+
+def test_every_exchange_has_a_deadline_whatever_arrives(rig):
+    emu, ext = rig(time_scale=0.05, busy_interval_s=1.0, driver={"reply_timeout_s": 0.3, "exchange_timeout_s": 1.0})
+    emu.inject("busy", seconds=1000.0)  # keep-alives every 50 ms for ever
+    start = time.monotonic()
+    with pytest.raises(DriverTimeout, match=r"within 1\.0 s \(the exchange's deadline\).*busy: processing"):
+        ext.temperature()
+    assert 0.9 < time.monotonic() - start < 1.5
+
+
+def test_a_resend_of_a_line_that_ran_resynchronises_instead_of_running_it_again(scripted):
+    seen: list[str] = []
+
+    def answer(wire: str) -> list[str]:
+        seen.append(wire)
+        if wire == numbered(4, "G1 E5 F300") and seen.count(wire) == 1:
+            return ["Error: expected line 3 got 4", "Resend:3", "ok"]  # OctoPrint's trigger_resend_lineno
+        return ["ok T:200.00 /200.00 @:0" if " M105*" in wire else "ok"]
+
+    ext = scripted(answer)
+    ext.feed(5, 5)
+    assert seen[3:] == [
+        numbered(3, "M105"),
+        numbered(4, "G1 E5 F300"),
+        numbered(3, "M110 N3"),
+        numbered(4, "G1 E5 F300"),
+    ]
+    assert ext.fed_mm_total == 5.0
+    assert ext.temperature() == (200.0, 200.0)
+    assert not any("firmware error" in e for e in ext.log)
+
+
+def test_a_line_number_error_without_resend_is_probed_at_once_and_not_kept_as_a_firmware_error(scripted):
+    seen: list[str] = []
+
+    def answer(wire: str) -> list[str]:
+        seen.append(wire)
+        if wire == numbered(4, "M105") and seen.count(wire) == 1:
+            return ["Error: No Line Number with checksum, Last Line: 3"]  # the line dropped, no Resend, no ok
+        if wire == numbered(5, "M105") and seen.count(wire) == 1:
+            return ["Error: expected line 4 got 5", "Resend:4", "ok"]
+        if wire == numbered(6, "M104 S0"):
+            return ["Error:Printer halted. kill() called!"]
+        return ["ok T:22.00 /0.00 @:0" if " M105*" in wire else "ok"]
+
+    ext = scripted(answer, reply_timeout_s=3.0, resend_ok_grace_s=0.2)
+    start = time.monotonic()
+    assert ext.temperature() == (22.0, 0.0)
+    assert time.monotonic() - start < 1.0  # well within the reply timeout
+    assert seen[4:] == [numbered(4, "M105"), numbered(5, "M105"), numbered(4, "M105"), numbered(5, "M105")]
+    with pytest.raises(DeviceHalted) as err:
+        ext.set_temperature(0)
+    assert "expected line" not in str(err.value) and "Line Number" not in str(err.value)
+
+
+def test_a_probe_answered_late_after_it_was_given_up_on_is_not_taken_for_the_next_commands_ok(scripted):
+    seen: list[str] = []
+
+    def answer(wire: str) -> list[str]:
+        seen.append(wire)
+        if wire == numbered(4, "G1 E5 F300"):
+            time.sleep(0.5)  # longer than the reply timeout: the driver probes
+            return ["ok"]
+        if wire == numbered(5, "M105"):
+            time.sleep(0.5)  # the probe's answer comes after the driver gave up on it
+            return ["ok T:11.00 /0.00 @:0"]
+        return ["ok T:22.00 /100.00 @:0" if " M105*" in wire else "ok"]
+
+    ext = scripted(answer, reply_timeout_s=0.3)
+    ext.feed(5, 5)
+    assert any("no ok is owed for it any more" in e for e in ext.log)
+    ext.set_temperature(100)  # the probe's late `ok T:11.00` comes while this is in flight
+    assert any("the late answer of a probe given up on: 'ok T:11.00 /0.00 @:0'" in e for e in ext.log)
+    assert ext.temperature() == (22.0, 100.0)  # every ok went to its own line
+    assert seen[-2:] == [numbered(6, "M104 S100"), numbered(7, "M105")]

@@ -1,4 +1,7 @@
-"""The Marlin firmware emulator, seen through the real ``serial.Serial`` on its pty (note ``notes/marlin.md``)."""
+"""The Marlin firmware emulator, seen through the real ``serial.Serial`` on its pty.
+
+What it plays is described in its module docstring; the protocol and its variants in ``docs/protocols/marlin.md``.
+"""
 
 from __future__ import annotations
 
@@ -19,10 +22,13 @@ from drivers.emulators.marlin_firmware import (
     COLD_EXTRUSION_LINE,
     GARBAGE,
     HALT_LINE,
+    KLIPPER_STATE_LINE,
     LONG_EXTRUSION_LINE,
     MarlinEmulator,
     banner_lines,
     checksum,
+    garble,
+    host_baud,
     main,
     numbered,
 )
@@ -630,6 +636,132 @@ def test_inject_rejects_unknown_faults_and_arguments(emu):
         emu.inject("reset", reason="cosmic ray")
     with pytest.raises(ValueError):
         MarlinEmulator(time_scale=-1)
+    with pytest.raises(ValueError, match="report_style"):
+        MarlinEmulator(report_style="smoothie")
+    with pytest.raises(ValueError, match="halt_style"):
+        MarlinEmulator(halt_style="grbl")
+
+
+def test_flood_sends_a_stream_of_noise_then_the_board_answers(emu, host):
+    emu.inject("flood", seconds=0.5, bytes_per_s=20000.0)
+    data = b""
+    deadline = time.monotonic() + 0.4
+    while time.monotonic() < deadline:
+        data += host.port.read(host.port.in_waiting or 1)
+    assert len(data) > 4000 and data.count(b"\n") > 5  # lines of noise keep coming
+    host.quiet(0.3)
+    host.send("M105")
+    assert host.until(lambda line: line.startswith("ok T:"))[-1] == "ok T:22.00 /0.00 @:0"
+
+
+# -- firmware variants -------------------------------------------------------------------------------------------------
+
+
+def test_ok_before_output_acknowledges_a_command_before_its_output():
+    with MarlinEmulator(time_scale=0.0, residency_s=0.0, ok_before_output=True) as emu:
+        h = connect(emu)
+        try:
+            assert h.ask(numbered(1, "M105")) == ["ok"]
+            assert h.line() == " T:22.00 /0.00 @:0"
+            assert h.ask(numbered(2, "M115")) == ["ok"]
+            assert h.line().startswith("FIRMWARE_NAME:Marlin")
+            h.until(lambda line: line.startswith("Cap:ARCS"))
+            lines = h.ask(numbered(3, "M109 S60"))
+            assert lines == ["ok"]  # before the wait
+            after = h.until(lambda line: line.startswith(" T:60.00"))
+            assert len(after) > 3 and emu.hotend_c == 60.0
+        finally:
+            h.close()
+
+
+@pytest.mark.parametrize(
+    ("style", "m105", "progress"),
+    [
+        ("marlin", "ok T:22.00 /0.00 @:0", re.compile(r" T:\d+\.\d{2} /60\.00 @:\d+")),
+        ("marlin1", "ok T:22.00 /0.00 @:0", re.compile(r"T:\d+\.\d E:0")),
+        ("repetier", "ok T:22.00 @:0", re.compile(r"T:\d+\.\d{2} E:0")),
+    ],
+)
+def test_report_styles(style, m105, progress):
+    with MarlinEmulator(time_scale=0.0, residency_s=0.0, report_style=style) as emu:
+        h = connect(emu)
+        try:
+            assert h.ask("M105") == [m105]
+            lines = h.ask("M109 S60")
+            assert lines[-1] == "ok" and len(lines) > 3
+            reports = [line for line in lines if line.startswith(("T:", " T:"))]
+            assert reports and all(progress.fullmatch(line) for line in reports), reports
+            assert ("TargetExtr0:60" in lines) == (style == "repetier")
+            assert h.ask("M104 S0") == (["TargetExtr0:0", "ok"] if style == "repetier" else ["ok"])
+        finally:
+            h.close()
+
+
+@pytest.mark.parametrize(
+    ("style", "lines"),
+    [
+        ("marlin", ["Error:Thermal Runaway, system stopped! Heater_ID: 0", "echo:THERMAL RUNAWAY", HALT_LINE]),
+        (
+            "repetier",
+            [
+                "fatal:Thermal Runaway - Printer stopped and heaters disabled due to this error. Fix error and restart "
+                "with M999."
+            ],
+        ),
+        ("klipper", ["!! Heater extruder not heating at expected rate", KLIPPER_STATE_LINE]),
+    ],
+)
+def test_halt_styles(style, lines):
+    with MarlinEmulator(time_scale=0.0, halt_style=style) as emu:
+        h = connect(emu)
+        try:
+            assert h.ask("M104 S200") == ["ok"]
+            emu.inject("thermal_runaway")
+            assert h.lines(len(lines)) == lines
+            wait_for(lambda: emu.halted)
+            assert emu.target_c == 0.0 and emu.heater_pwm == 0
+            h.send("M105")
+            assert h.quiet() == b""  # halted: silent until a reset
+        finally:
+            h.close()
+
+
+@pytest.mark.parametrize("rate", [9600, 115200, 250000])
+def test_host_baud_reads_the_rate_the_host_opened_the_pty_at(emu, rate):
+    port = serial.Serial(emu.device, rate, timeout=0.02)
+    try:
+        assert host_baud(emu._master) == rate  # type: ignore[arg-type]
+    finally:
+        port.close()
+
+
+def test_enforce_baud_garbles_both_ways_at_another_rate():
+    with MarlinEmulator(time_scale=0.0, baud=250000, enforce_baud=True) as emu:
+        port = serial.Serial(emu.device, 115200, timeout=0.05)
+        try:
+            data = b""
+            deadline = time.monotonic() + 2.0
+            while data.count(b"\n") < len(banner_lines()) and time.monotonic() < deadline:
+                data += port.read(port.in_waiting or 1)
+            assert data == garble("".join(line + "\n" for line in banner_lines()).encode())
+            assert all(b >= 0x80 for b in data.replace(b"\n", b""))
+            port.write(HELLO.encode() + b"\n")
+            wait_for(lambda: emu.received)
+            junk = garble(HELLO.encode()).decode("latin-1")
+            assert emu.received == [junk] and emu.executed == [junk]  # a line of noise to the board too
+            assert port.read(200).startswith(garble(b"echo:Unknown command"))
+        finally:
+            port.close()
+        time.sleep(0.1)  # the board sees the port closed: the next open resets it
+        port = serial.Serial(emu.device, 250000, timeout=0.05)  # the right rate works
+        try:
+            data = b""
+            deadline = time.monotonic() + 2.0
+            while b"start\n" not in data and time.monotonic() < deadline:
+                data += port.read(port.in_waiting or 1)
+            assert b"start\n" in data
+        finally:
+            port.close()
 
 
 # -- halts and the emergency parser ------------------------------------------------------------------------------------
@@ -783,3 +915,6 @@ def test_cli_prints_its_device_serves_and_stops_on_sigterm(tmp_path):
 def test_cli_refuses_bad_input(capsys):
     assert main(["--time-scale", "-1"]) == 2
     assert capsys.readouterr().err.startswith("ValueError: ")
+    with pytest.raises(SystemExit) as exit_:
+        main(["--halt-style", "grbl"])  # the firmware variants are choices
+    assert exit_.value.code == 2 and "invalid choice: 'grbl'" in capsys.readouterr().err
