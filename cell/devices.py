@@ -350,8 +350,9 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
         | ({"pose stream": devices.pose_stream} if devices.pose_stream is not None else {})
     )
     try:
-        if devices.air is None:
-            check_vacuum_inputs(devices.robot, loaded)
+        # the vacuum sensors are read on the real robot in an air run too (a read switches nothing): a server
+        # without the I/O codes, or an index with no signal, is found before the arm moves, not at the cell
+        check_vacuum_inputs(devices.air.real if devices.air is not None else devices.robot, loaded)
         tool = progress.active_tool or loaded.profile.tools[0].name
         devices.robot.set_tool(tool, pose_from_xyzrpy(loaded.profile.tool(tool).tcp))
         if devices.air is not None:

@@ -1,13 +1,13 @@
-"""ABB arms over the open_abb RAPID socket protocol (``../shared/notes/open_abb.md``).
+"""ABB arms over the open_abb RAPID socket protocol (``docs/protocols/open_abb.md``; section numbers below are its).
 
-The client speaks the protocol exactly as the RAPID server on the controller does, so a cell that
-already runs the upstream open_abb ``SERVER.mod`` needs nothing new; the project's own server
-(``drivers/rapid/``) adds two codes for digital I/O (97 set output, 96 read input), which the vacuum
-gripper needs. A refused I/O request says which of the two causes it can be (the upstream server,
-or an index the server has no signal for); :attr:`ABBRobot.has_digital_io` tells whether input 0
-could be read at connect.
+The client speaks the protocol exactly as the RAPID server on the controller does, so it works with
+the upstream open_abb ``SERVER.mod`` as well as with the project's own server (``drivers/rapid/SERVER.mod``),
+which adds two codes for digital I/O (97 set output, 96 read input) that the vacuum gripper needs, and
+refuses with ``ok = 0`` what upstream accepts and then fails on (section 12). A refused I/O request says
+which causes it can have (the upstream server, an index the server has no signal for, a device that is
+not running); :attr:`ABBRobot.has_digital_io` tells whether input 0 could be read at connect.
 
-What the server's quirks demand (note, section 13), and how this driver meets it:
+What the protocol demands (section 13), and how this driver meets it:
 
 - **Strict lock-step**: one request in flight (a lock), written with one ``sendall`` of at most
   80 bytes, every parameter followed by a space, ``#`` last. The server handles one receive as one
@@ -20,6 +20,9 @@ What the server's quirks demand (note, section 13), and how this driver meets it
   raised (``DriverTimeout``, ``ConnectionLost``, ``ProtocolError``) and nothing is resent; the next
   command needs :meth:`connect` again. A refusal (``ok = 0``) keeps the session: ``MotionRefused`` for
   a motion, ``ProtocolError`` otherwise.
+- **Only values both servers take**: speeds above 0 after rounding to what is sent, zones of 0 or
+  more, unit quaternions, at most 10 parameters, at most 512 buffer points; anything else is refused
+  here before it is sent (upstream would take it and stop at the next move, section 8).
 - **Fine zones**: every move of the :class:`~drivers.protocols.Robot` protocol returns when the robot
   is at its target (captures, picks and placements need it), so the zone is a fine point; only
   :meth:`ABBRobot.move_path` flies by, through the server's buffer.
@@ -27,11 +30,12 @@ What the server's quirks demand (note, section 13), and how this driver meets it
   pose and joints read back; a program restart on the controller resets them.
 - **Units at the boundary only**: the wire speaks mm and quaternions with w first; the rest of the
   project speaks 4x4 transforms in mm.
-- After every move the pose is read back and checked against the target (the server's ``ok`` only
-  means "parsed"; section 8).
+- After every move the pose is read back and checked against the target (upstream's ``ok`` only means
+  "parsed", and a move refused by the project's server's error handler may have gone part of the way;
+  section 8).
 
-The upstream server has no joint-space move to a Cartesian target, so :meth:`move_joint` is a linear
-move (safe: its path is the one a person expects). The protocol has no stop either: a move cannot be
+The protocol has no joint-space move to a Cartesian target, so :meth:`move_joint` is a linear move
+(safe: its path is the one a person expects). The protocol has no stop either: a move cannot be
 interrupted from here (use the controller's stop input or the pendant); :meth:`stop` says so when a
 move may still be running.
 
@@ -60,8 +64,10 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 5000
 MAX_REQUEST_BYTES = 80  # the server's receive string
+MAX_REPLY_CHARS = 80  # no reply is longer (a RAPID string)
 MAX_PARAMS = 10
 BUFFER_CAPACITY = 512
+IO_INDICES = range(8)  # the digital I/O indices of drivers/rapid/SERVER.mod (doNames{8}, diNames{8})
 _LOGGER_FIELDS = {"0": 11, "1": 10}  # tokens after '#': kind, date, time, t, then 7 pose or 6 joint values
 
 # Data tokens of each reply, as regular expressions (decimals as the server prints them).
@@ -187,7 +193,8 @@ def parse_reply(raw: str, code: int) -> Reply | None:
             raise ValueError("data in a reply that has none")
         return Reply(code, True, [], raw)
     if code == 98:
-        if rest.count("*") >= 2 and not rest.endswith("*"):
+        # the project's server cuts the info to fit 80 characters, so a reply of 80 is whole however it ends
+        if (rest.count("*") >= 2 and not rest.endswith("*")) or len(raw) >= MAX_REPLY_CHARS:
             return Reply(code, True, rest.split("*"), raw)
         return None
     data = tokens[2:]
@@ -298,7 +305,8 @@ class ABBRobot:
         else:
             raise ConnectionLost(
                 f"cannot reach the RAPID server at {self.host}:{self.port} ({last}); is the SERVER task running "
-                "and ipController set to the controller's address?",
+                "and ipController set to the controller's address? (The project's SERVER.mod also refuses a "
+                "connection while another client is connected.)",
                 self.name,
             ) from last
         self._motion_unknown = None
@@ -339,10 +347,11 @@ class ABBRobot:
             sock.close()
 
     def _ping_first(self) -> None:
-        """The session's first request: a ping whose reply may follow a stale one (section 8's RETRY).
+        """The session's first request: a ping whose reply may follow a stale one (upstream's RETRY, section 8).
 
-        A reply to an earlier session's request, sent by the server's error handler to the new client,
-        is discarded with a warning (the previous session's last command may have been carried out).
+        A reply to an earlier session's request, sent by the upstream server's error handler to the new
+        client, is discarded with a warning (the previous session's last command may have been carried
+        out). The project's server retries nothing, so there it never happens.
         """
         assert self._sock is not None
         request = format_request(0, [])
@@ -355,7 +364,7 @@ class ABBRobot:
                 self._drop()
                 raise DriverTimeout(
                     f"no reply to a ping within {self.first_reply_timeout_s} s: the SERVER task may be stopped "
-                    "(check the pendant) or serving another client",
+                    "(check the pendant) or, if it is the upstream server, serving another client",
                     self.name,
                 )
             chunk = self._recv(remaining, request.decode())
@@ -373,8 +382,9 @@ class ABBRobot:
     def _probe_io(self) -> bool:
         """Whether input 0 can be read (``96 0 #``): the upstream server refuses code 96.
 
-        Informational: the project's server also refuses an index it has no signal for, so the cell
-        checks the very inputs a recipe needs (:func:`cell.devices.start_devices`).
+        Informational only: the project's server also refuses an index it has no signal for, and index 0
+        need not have one, so the cell checks the very inputs a recipe needs
+        (:func:`cell.devices.start_devices`).
         """
         reply = self._request(96, ["0"], check_ok=False)
         return reply.ok
@@ -460,11 +470,19 @@ class ABBRobot:
 
     # -- settings ---------------------------------------------------------------------------------
     def set_speed(self, speed_mm_s: float, rotation_deg_s: float | None = None) -> None:
-        """The TCP speed (mm/s) and orientation speed (deg/s) of the following moves."""
+        """The TCP speed (mm/s) and orientation speed (deg/s) of the following moves.
+
+        Both are sent rounded (0.1 mm/s, 0.01 deg/s) and must stay above 0 after that: the project's
+        server refuses a speed of 0 (``8 0``), the upstream one takes it and stops at the next move.
+        """
         if not (speed_mm_s > 0 and math.isfinite(speed_mm_s)):
             raise MotionRefused(f"speed {speed_mm_s} mm/s must be positive", self.name)
-        v_ori = float(rotation_deg_s or self.rotation_speed_deg_s)
+        v_ori = float(self.rotation_speed_deg_s if rotation_deg_s is None else rotation_deg_s)
         want = (round(float(speed_mm_s), 1), round(v_ori, 2))
+        if not want[0] > 0:
+            raise MotionRefused(f"speed {speed_mm_s} mm/s is 0 at the 0.1 mm/s the server is sent", self.name)
+        if not (want[1] > 0 and math.isfinite(want[1])):
+            raise MotionRefused(f"orientation speed {v_ori} deg/s must be at least 0.01 deg/s", self.name)
         if want == self._speed:
             return
         self._request(8, [_field(want[0], 1), _field(want[1], 2), _field(want[0], 1), _field(want[1], 2)])
@@ -475,7 +493,13 @@ class ABBRobot:
         self._set_zone((1, 0.0, 0.0, 0.0))
 
     def set_zone(self, pzone_mm: float, zone_ori_deg: float = 0.1) -> None:
-        """A fly-by zone (mm): the reply comes before the robot is there (section 9)."""
+        """A fly-by zone (mm): the reply comes before the robot is there (section 9); 0 or less is a fine point.
+
+        A negative ``zone_ori_deg`` is refused here (the project's server refuses it, upstream fails at
+        the next move).
+        """
+        if not (zone_ori_deg >= 0 and math.isfinite(zone_ori_deg)) or not math.isfinite(pzone_mm):
+            raise MotionRefused(f"zone {pzone_mm} mm / {zone_ori_deg} deg: both must be finite, 0 or more", self.name)
         if pzone_mm <= 0:
             self.set_zone_fine()
         else:
@@ -569,8 +593,9 @@ class ABBRobot:
     def move_path(self, poses: list[np.ndarray], speed_mm_s: float, zone_mm: float = 1.0) -> None:
         """MoveL through the poses without stopping (the server's buffer, fly-by zones), to the last one.
 
-        The buffer is cleared, filled, its length checked (the server drops points past 512 and
-        still says ok), executed, and the zone set back to a fine point.
+        At most 512 poses (the buffer's size: the project's server refuses a 513th, upstream drops it
+        and still says ok). The buffer is cleared, filled, its length checked, executed, and the zone
+        set back to a fine point.
         """
         if not poses:
             return
@@ -621,10 +646,20 @@ class ABBRobot:
     def _io(self, code: int, params: list[str], what: str, channel: int) -> Reply:
         reply = self._request(code, params, check_ok=False)
         if not reply.ok:
+            names = "doNames" if code == 97 else "diNames"
+            if channel not in IO_INDICES:
+                cause = (
+                    f"index {channel} is outside {IO_INDICES[0]}-{IO_INDICES[-1]}, the indices of "
+                    f"drivers/rapid/SERVER.mod's {names} (and the upstream open_abb server has no digital I/O)"
+                )
+            else:
+                cause = (
+                    "either it is the upstream open_abb server, which has no digital I/O codes (load the project's "
+                    f"drivers/rapid/SERVER.mod), or index {channel} has no signal bound in its {names} (the "
+                    "FlexPendant says so at program start), or that signal's I/O device is not running"
+                )
             raise ProtocolError(
-                f"the RAPID server refused to {what} {channel}: either it is the upstream open_abb server, which has "
-                "no digital I/O codes (load the project's drivers/rapid/SERVER.mod), or index "
-                f"{channel} is not configured in its {'doNames' if code == 97 else 'diNames'}",
+                f"the RAPID server refused to {what} {channel}: {cause}",
                 self.name,
                 format_request(code, params).decode(),
                 reply.raw,
@@ -645,7 +680,9 @@ class ABBLogger:
     """Reads the logger task's stream (section 10) in a thread; reconnects on its own after a drop.
 
     Messages start with ``#`` and have no terminator: ``# 0 date time t x y z q1 q2 q3 q4`` (pose) and
-    ``# 1 date time t j1 .. j6`` (joints); one is accepted when it has its full field count.
+    ``# 1 date time t j1 .. j6`` (joints); one is accepted when it has its full field count and its
+    last value the usual decimals, or else when the next ``#`` arrives (the project's logger sends
+    fewer decimals when a message would not fit 80 characters).
     """
 
     def __init__(self, host: str, port: int, name: str = "abb logger", reconnect_s: float = 0.5) -> None:

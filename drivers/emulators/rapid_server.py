@@ -1,67 +1,95 @@
-"""An emulator of the open_abb RAPID socket server (``SERVER.mod`` and ``LOGGER.mod``), for tests and air runs.
+"""An emulator of the ABB controller's RAPID socket server and its logger, for tests and air runs.
 
 It speaks the real wire format over TCP (loopback by default), so the real ABB driver (``drivers/abb.py``)
-can be tested against it, or a recipe can be "air run" without a controller. It was written from the
-protocol note ``notes/open_abb.md`` (reference revision ``fuerte-devel`` HEAD, plus the project's digital
-I/O extension of section 14); no open_abb code was copied.
+can be tested against it, or a recipe can be "air run" without a controller. It is written from the
+protocol description ``docs/protocols/open_abb.md`` (the section numbers below are that file's) and from
+the project's RAPID modules; no open_abb code was copied.
 
-What it reproduces (section numbers of the note):
+It imitates one of two servers, chosen by ``flavour``:
+
+- ``"server_mod"`` (the default): the server this project ships, ``drivers/rapid/SERVER.mod`` with
+  ``drivers/rapid/LOGGER.mod``, answer for answer. Every refusal of SERVER.mod (its ``! REFUSE:``
+  markers) has its twin here, and ``tests/drivers/emulators/test_server_mod_twin.py`` checks it, with
+  the codes and parameter counts SERVER.mod dispatches on;
+- ``"upstream"``: the upstream open_abb server (``fuerte-devel`` HEAD), which has no digital I/O and
+  lets through a number of requests it then fails on (section 12 lists the differences).
+
+What both reproduce:
 
 - connection lifecycle (2): one client at a time; a wait of ``accept_delay_s`` (0.5 s) after the accept
-  before the first receive; a second client can connect (the listening socket stays open) but is never
-  served, and is reset when the first session ends and that listening socket is closed; code 99 and a
-  client close both close the client *and* the listening socket and open a new one on the same port;
-  tool, work object, speed, zone, motion buffer, circle point, external-axis target and the parser's
-  globals survive sessions and are reset only by :meth:`RapidServer.restart_program` ("PP to main");
+  before the first receive; code 99 and a client close both close the client *and* the listening socket
+  and open a new one on the same port; tool, work object, speed, zone, motion buffer, circle point,
+  external-axis target and the parser's last code survive sessions and are reset only by
+  :meth:`RapidServer.restart_program` ("PP to main");
 - framing (3): one ``recv`` of at most 80 bytes is one request (the rest of a longer request is read as
   the next request); the first ``#`` ends it and whatever follows in the same receive is discarded, so
   two requests arriving together get one reply; replies are ``<code> <ok> <data>`` with no terminator,
-  ending with a space when there is no data;
-- parsing (4): the global instruction code and ten parameter slots, stale values for tokens that do not
-  convert, count -1 (reply ``<previous code> 0``) when there is no ``#`` or the code token does not
-  convert, RAPID number literals only, IEEE single precision (``np.float32``) for every stored number,
-  ``NumToStr`` fixed-point output (so ``3.7 #`` gets ``4 0``), an 11th parameter as a runtime error;
-- the instruction table (6) with its reply formats and decimals, code 5 cutting values to 8 characters
-  (a runtime error when a value prints shorter), code 30 silently dropping past 512 entries, 33 keeping
-  the buffer and each point's own speed, 36 without a 35 failing on the all-zero circle point; any reply
-  longer than 80 characters is a runtime error (the client is dropped with no reply);
+  ending with a space when there is no data; a malformed request echoes the last readable code;
+- numbers (5): RAPID number literals only, IEEE single precision (``np.float32``) for every stored
+  number, ``NumToStr`` fixed-point output (so ``3.7 #`` gets ``4 0``);
+- the codes (6) with their parameter counts, reply formats and decimals; 33 keeps the buffer and each
+  point's own speed;
 - frames (5): a Cartesian target is the TCP of the current tool in the current work object; the
   emulator keeps the *flange* in the base frame, so a new tool or work object changes what code 3
   reports for the same physical pose; quaternions are w-first on the wire;
-- errors (8): runtime errors close the client without a reply and listen again; motion errors (flange
-  outside ``reach_mm``, a target, tool or work object quaternion with ``|sum q^2 - 1| > 0.1``, zero speed
-  at move time, an undefined or degenerate circle) *stop the SERVER task*: no reply, the socket stays
-  open, nothing more is read until :meth:`RapidServer.restart_program`, which also resets the defaults;
+- motion errors that stop the SERVER task (8): a flange outside ``reach_mm`` or a degenerate circle:
+  no reply, the socket stays open, nothing more is read until :meth:`RapidServer.restart_program`,
+  which also resets the defaults;
 - motion timing (9): a move takes ``max(distance / v_tcp, angle / v_ori) * time_scale`` seconds along a
   trajectory in time (``get_cartesian`` and the logger report the interpolated pose); the reply comes at
   the end for a fine point and ``0.1 s * time_scale`` early for a fly-by zone; nothing is read during a
   move, so requests sent meanwhile pile up and are read as one;
 - the logger port (10): ``# 0 ...`` Cartesian (1 and 3 decimals) and ``# 1 ...`` joint messages (2
   decimals), ``logger_wait_s`` apart, no terminators, date and time fixed when the logger starts, a clock
-  with 2 decimals; a message over 80 characters drops the logger client;
-- the digital I/O extension (14): 97 sets DO n, 96 reads DI n (``io_codes=False`` gives the upstream
-  ``<code> 0`` instead); with ``inputs_follow_outputs`` DI n reads what DO n was last set to.
+  with 2 decimals.
+
+Where they differ (SERVER.mod / upstream; section 12):
+
+- a second client: refused at once (the listening socket is closed after the accept) / accepted into
+  the backlog, never served, reset when the first session ends;
+- parsing (4): an empty or unreadable parameter, or an 11th one, makes the request malformed (``<code>
+  0``) / an unreadable parameter takes its slot's stale value and an 11th is a runtime error;
+- refused with ok 0 and nothing changed / accepted: a quaternion with ``|sum q^2 - 1| > 0.1`` in codes
+  1, 6, 7, 30, 35, 36 (upstream: the next move stops the task), a speed of 0 or less or a negative
+  zone (the next move stops the task), a 513th buffer point (upstream: dropped, ``30 1``), code 36
+  without a 35 (upstream: the all-zero circle point stops the task);
+- runtime errors (8): the reply ``<code> 0`` and the session goes on / the client is dropped without a
+  reply. Upstream raises them for a reply over 80 characters, code 5 on a value shorter than 8
+  characters, and an 11th parameter; SERVER.mod avoids all three (a reply that does not fit is refused,
+  values are cut only when longer, the 98 info is cut to fit) and raises one only when an I/O device
+  is down (``io_offline``);
+- digital I/O (7): 97 sets DO n and 96 reads DI n for the indices 0-7 whose signal is bound
+  (``bound_outputs``, ``bound_inputs``; by default all eight, as SERVER.mod's default ``doNames`` and
+  ``diNames``); any other index, a fraction or a value other than 0/1 is refused / the codes do not
+  exist (``<code> 0``). With ``inputs_follow_outputs`` DI n reads what DO n was last set to;
+- the logger (10): a message that would exceed 80 characters is sent with fewer decimals (or skipped),
+  a second logger client is refused, ``<t>`` restarts after 4 000 000 s, 0.01 s between messages by
+  default / the logger drops its client, a second one waits in the backlog, 0.1 s between messages.
 
 For driver tests it can also misbehave on purpose (:meth:`RapidServer.inject`): garbage, partial, split,
 silent, dropped, refused and wrongly echoed replies, a program stop, and a stale reply on connect.
 
 What it does not model: the IRB kinematics (joints come from a deterministic toy mapping, see
 :func:`joints_from_flange`), joint limits, corner blending of fly-by zones (the path goes through every
-target), the RETRY of a failed statement on the next client (section 8; the ``stale_on_connect`` fault
-gives the visible hazard), external-axis motion (code 34 stores the values and completes at once), the
-speed override of the pendant, and the ``master``/``legacy``/``repo_reorg`` variants.
+target), the upstream RETRY of a failed statement on the next client (section 8; the
+``stale_on_connect`` fault gives the visible hazard), external-axis motion (code 34 stores the values and
+completes at once), the speed override of the pendant, and the older upstream branches (``master``,
+``legacy``, ``repo_reorg``).
 
 Run it::
 
-    python -m drivers.emulators.rapid_server                      # 127.0.0.1:5000, logger on 5001
+    python -m drivers.emulators.rapid_server                      # SERVER.mod on 127.0.0.1:5000, logger 5001
     python -m drivers.emulators.rapid_server --port 0 --no-logger -v
-    python -m drivers.emulators.rapid_server --upstream --time-scale 0.1
+    python -m drivers.emulators.rapid_server --inputs 1,2 --outputs 1,2   # only those signals bound
+    python -m drivers.emulators.rapid_server --upstream --time-scale 0.1  # the upstream open_abb server
 
 It prints ``listening on HOST:PORT (logger HOST:PORT)`` once bound and runs until SIGINT or SIGTERM.
 In Python::
 
-    with RapidServer(accept_delay_s=0.01, time_scale=0.0) as server:
+    with RapidServer(accept_delay_s=0.01, time_scale=0.0) as server:                       # SERVER.mod
         ...  # connect to ("127.0.0.1", server.port)
+    with RapidServer(flavour="upstream", accept_delay_s=0.01, time_scale=0.0) as server:  # upstream
+        ...
 """
 
 from __future__ import annotations
@@ -75,7 +103,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from decimal import ROUND_HALF_UP, Context, Decimal
 
@@ -86,6 +114,7 @@ from drivers.emulators.harness import serve
 
 __all__ = [
     "FAULTS",
+    "FLAVOURS",
     "RapidServer",
     "flange_from_joints",
     "joints_from_flange",
@@ -93,13 +122,25 @@ __all__ = [
     "num_to_str",
     "parse_request",
     "rapid_num",
+    "usable_orient",
 ]
 
 _log = logging.getLogger(__name__)
 
-MAX_STRING = 80  # RAPID strings hold 80 characters: the receive size and the longest reply
-N_SLOTS = 10  # parameter slots of the parser
-BUFFER_CAPACITY = 512
+FLAVOURS = ("server_mod", "upstream")  # the project's drivers/rapid/SERVER.mod, the upstream open_abb server
+SERVER_PORT = 5000  # serverPort
+LOGGER_PORT = 5001  # loggerPort
+MAX_STRING = 80  # RAPID strings hold 80 characters: the receive size and the longest reply (MAX_LINE)
+MAX_DATA = 75  # SERVER.mod: the longest data part of a reply, 80 minus "NN N "
+N_SLOTS = 10  # parameter slots of the parser (MAX_PARAMS)
+BUFFER_CAPACITY = 512  # BUFFER_SIZE
+IO_SLOTS = 8  # SERVER.mod: doNames{8} / diNames{8}, protocol indices 0-7 (MAX_IO)
+USABLE_ORIENT = 0.1  # a quaternion is usable when |sum q^2 - 1| <= this
+LOGGER_WAIT_S = {"server_mod": 0.01, "upstream": 0.1}  # loggerWaitTime of each LOGGER.mod
+LOGGER_CLOCK_LIMIT_S = 4_000_000.0  # LOGGER.mod restarts its clock (and date and time) past this
+# LOGGER.mod's decimals, tried in turn until a message fits 80 characters (CartesianMessage, JointMessage)
+LOGGER_POSE_DECIMALS = ((1, 3, 2), (0, 3, 2), (0, 2, 2), (0, 2, 0))  # (x y z, quaternion, <t>)
+LOGGER_JOINT_DECIMALS = ((2, 2), (1, 2), (1, 0))  # (joints, <t>)
 FLYBY_LEAD_S = 0.1  # a fly-by move replies this much (times time_scale) before it arrives
 SPLIT_GAP_S = 0.05
 IDENTITY_FRAME = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
@@ -145,7 +186,7 @@ def rapid_num(token: str) -> float | None:
 def num_to_str(value: float, decimals: int) -> str:
     """NumToStr: fixed point with ``decimals`` decimals, rounded half away from zero, no exponent.
 
-    A negative value that rounds to zero keeps its sign (``-0.00``); the note leaves this open.
+    A negative value that rounds to zero keeps its sign (``-0.00``); how RAPID prints it is not checked yet.
 
     >>> num_to_str(3.7, 0), num_to_str(5, 2), num_to_str(9e9, 2), num_to_str(-0.0, 3), num_to_str(-0.001, 2)
     ('4', '5.00', '8999999488.00', '0.000', '-0.00')
@@ -160,25 +201,85 @@ class ParsedRequest:
     """What the server's parser leaves in its globals after one receive."""
 
     code: float  # the instruction code dispatched on (the previous one if this request has none)
-    slots: tuple[float, ...]  # the ten parameter slots (stale where a token did not convert)
-    count: int  # number of parameters, -1 for a corrupt request
-    too_many: bool = False  # an 11th parameter: a runtime error (index out of bounds)
+    slots: tuple[float, ...]  # the ten parameter slots (upstream: stale where a token did not convert)
+    count: int  # number of parameters, -1 for a malformed request
+    too_many: bool = False  # upstream: an 11th parameter, a runtime error (index out of bounds)
 
 
-def parse_request(text: str, code: float = 0.0, slots: Sequence[float] = (0.0,) * N_SLOTS) -> ParsedRequest:
-    """Parse one received string the way ``SERVER.mod`` does (note section 4).
+def parse_request(
+    text: str,
+    code: float = 0.0,
+    slots: Sequence[float] = (0.0,) * N_SLOTS,
+    *,
+    flavour: str = "server_mod",
+) -> ParsedRequest:
+    """Parse one received string the way the server of ``flavour`` does (protocol section 4).
 
-    ``code`` and ``slots`` are the parser's globals before this request.
+    ``code`` and ``slots`` are the parser's globals before this request. SERVER.mod's ``ParseRequest``
+    reads the request completely or not at all: an empty or unreadable parameter, or an 11th, makes it
+    malformed (count -1), though the code, once read, is kept:
 
     >>> parse_request("01 1 2 3 4 5 6 7#").count
     6
-    >>> p = parse_request("08 abc 55 #", 3.0, (100.0,) + (0.0,) * 9)
-    >>> p.code, p.count, p.slots[:2]
-    (8.0, 2, (100.0, 55.0))
+    >>> p = parse_request("08 abc 55 #", 3.0)
+    >>> p.code, p.count
+    (8.0, -1)
     >>> parse_request("03#", 8.0).code, parse_request("03#", 8.0).count
     (8.0, -1)
+    >>> parse_request("00 1 2 3 4 5 6 7 8 9 10 11 #").count
+    -1
+
+    The upstream parser counts every space-terminated token and leaves a stale value in the slot of one
+    that does not convert; an 11th parameter is a runtime error:
+
+    >>> p = parse_request("08 abc 55 #", 3.0, (100.0,) + (0.0,) * 9, flavour="upstream")
+    >>> p.code, p.count, p.slots[:2]
+    (8.0, 2, (100.0, 55.0))
+    >>> parse_request("00 1 2 3 4 5 6 7 8 9 10 11 #", flavour="upstream").too_many
+    True
     """
-    slots = tuple(slots)
+    if flavour not in FLAVOURS:
+        raise ValueError(f"unknown flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
+    if flavour == "upstream":
+        return _parse_upstream(text, code, tuple(slots))
+    return _parse_server_mod(text, code, tuple(slots))
+
+
+def _parse_server_mod(text: str, code: float, slots: tuple[float, ...]) -> ParsedRequest:
+    """SERVER.mod's ``ParseRequest``, statement for statement (0-based positions here, 1-based there)."""
+    hash_at = text.find("#")
+    if not text or hash_at < 0:  # empty-request, no-hash
+        return ParsedRequest(code, slots, -1)
+    space = text.find(" ")  # the first space anywhere
+    if space <= 0 or space > hash_at:  # leading-space, no-code-token (no space, or the first after the '#')
+        return ParsedRequest(code, slots, -1)
+    value = rapid_num(text[:space])
+    if value is None:  # unreadable-code
+        return ParsedRequest(code, slots, -1)
+    new = list(slots)
+    count = 0
+    all_read = True
+    start = space + 1
+    while start < hash_at:
+        end = text.find(" ", start)
+        if end < 0 or end > hash_at:  # no space before the '#': the rest is not a parameter
+            break
+        count += 1
+        if count > N_SLOTS:  # too-many-params
+            all_read = False
+        elif end == start:  # empty-param
+            all_read = False
+        else:
+            converted = rapid_num(text[start:end])
+            if converted is None:  # unreadable-param
+                all_read = False
+            else:
+                new[count - 1] = converted
+        start = end + 1
+    return ParsedRequest(value, tuple(new), count if all_read else -1)
+
+
+def _parse_upstream(text: str, code: float, slots: tuple[float, ...]) -> ParsedRequest:
     hash_at = text.find("#")
     if hash_at < 0:
         return ParsedRequest(code, slots, -1)
@@ -201,6 +302,27 @@ def parse_request(text: str, code: float = 0.0, slots: Sequence[float] = (0.0,) 
         count += 1
         start = end + 1
     return ParsedRequest(value, tuple(new), count)
+
+
+def usable_orient(q: Sequence[float]) -> bool:
+    """SERVER.mod's ``UsableOrient``: the squared norm of the quaternion within 0.1 of 1.
+
+    >>> usable_orient((1, 0, 0, 0)), usable_orient((0.5, 0, 0.5, 0)), usable_orient((0, 0, 0, 0))
+    (True, False, False)
+    """
+    return abs(sum(float(v) * float(v) for v in q) - 1.0) <= USABLE_ORIENT
+
+
+def clip_join(head: str, tail: str, room: int = MAX_DATA) -> str:
+    """SERVER.mod's ``ClipJoin``: ``head + tail``, the tail cut so that the result has at most ``room`` characters.
+
+    >>> clip_join("abc", "defg", 5), clip_join("abcde", "f", 5)
+    ('abcde', 'abcde')
+    """
+    left = room - len(head)
+    if left <= 0 or not tail:
+        return head
+    return head + tail[:left]
 
 
 # -- poses and the toy joint mapping ---------------------------------------------------------------------------------
@@ -350,11 +472,12 @@ class _Restart(_Interrupted):
 
 
 class _MotionError(Exception):
-    """A motion error that stops the SERVER task (note section 8, level 4)."""
+    """A motion error that stops the SERVER task (protocol section 8)."""
 
 
 class _RuntimeError(Exception):
-    """A RAPID runtime error: the handler drops the client without a reply (section 8, level 3)."""
+    """A RAPID runtime error (protocol section 8): upstream drops the client without a reply, SERVER.mod answers
+    ``<code> 0`` and goes on."""
 
 
 class _BadMessage(Exception):
@@ -468,6 +591,16 @@ def _send(sock: socket.socket, payload: bytes) -> None:
         _log.debug("send failed: %s", exc)
 
 
+def _io_indices(indices: Iterable[int], what: str) -> frozenset[int]:
+    """A set of digital I/O indices, each a whole number 0-7 (SERVER.mod's slots)."""
+    out = set()
+    for index in indices:
+        if isinstance(index, bool) or int(index) != index or not 0 <= int(index) < IO_SLOTS:
+            raise ValueError(f"{what}: {index!r} is not an I/O index 0-{IO_SLOTS - 1}")
+        out.add(int(index))
+    return frozenset(out)
+
+
 # the parameter counts an instruction accepts, and the command that runs it (its reply data, None for no reply)
 _Instruction = tuple[tuple[int, ...], Callable[[tuple[float, ...]], "str | None"]]
 
@@ -476,12 +609,25 @@ _Instruction = tuple[tuple[int, ...], Callable[[tuple[float, ...]], "str | None"
 
 
 class RapidServer:
-    """The open_abb ``SERVER`` (motion port) and ``LOGGER`` (logger port) tasks of one ABB controller.
+    """The ``SERVER`` (motion port) and ``LOGGER`` (logger port) tasks of one ABB controller.
+
+    ``flavour`` is the server it imitates: ``"server_mod"`` (the project's ``drivers/rapid/SERVER.mod``
+    and ``LOGGER.mod``, the default) or ``"upstream"`` (the open_abb server; see the module docstring).
 
     ``port=0`` and ``logger_port=0`` pick free ports (read :attr:`port` and :attr:`logger_port` after
     :meth:`start`); ``logger_port=None`` runs no logger. ``time_scale`` multiplies every move duration
     (0 = instantaneous). ``start_flange`` is the flange pose in the base frame at start-up
-    (``x y z q1 q2 q3 q4``, mm, w-first). ``robot_info`` is what code 98 reports.
+    (``x y z q1 q2 q3 q4``, mm, w-first). ``robot_info`` is what code 98 reports (serial number,
+    RobotWare version and robot type joined by ``*``). ``logger_wait_s`` is the logger's pause after each
+    message (by default the flavour's ``loggerWaitTime``: 0.01 s for SERVER.mod, 0.1 s upstream).
+
+    Digital I/O (SERVER.mod only): ``bound_outputs`` and ``bound_inputs`` are the indices (0-7) whose
+    ``doNames`` / ``diNames`` entry names a signal that ``AliasIO`` bound at program start; requests for
+    any other index are refused. By default all eight, as SERVER.mod's default names. ``io_offline``
+    are bound indices whose I/O device is not running: a request for them raises a runtime error, which
+    SERVER.mod's handler answers with ``<code> 0``. ``io_codes=False`` gives a server without the codes
+    96 and 97 (``<code> 0``, the same answer SERVER.mod gives when nothing is bound); the upstream server
+    never has them.
 
     ``clock`` is the controller's clock (monotonic seconds, ``time.monotonic`` by default): every wait of
     the tasks (moves, the accept delay, the gap of a split reply, the logger's period) and the logger's
@@ -505,24 +651,40 @@ class RapidServer:
         port: int = 0,
         logger_port: int | None = 0,
         *,
-        io_codes: bool = True,
+        flavour: str = "server_mod",
+        io_codes: bool | None = None,
+        bound_outputs: Iterable[int] = range(IO_SLOTS),
+        bound_inputs: Iterable[int] = range(IO_SLOTS),
+        io_offline: Iterable[int] = (),
         accept_delay_s: float = 0.5,
         time_scale: float = 1.0,
-        logger_wait_s: float = 0.1,
+        logger_wait_s: float | None = None,
         reach_mm: float = 2550.0,
         inputs_follow_outputs: bool = True,
         start_flange: Sequence[float] = HOME_FLANGE,
         robot_info: str = ROBOT_INFO,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        if flavour not in FLAVOURS:
+            raise ValueError(f"unknown flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
+        if io_codes is None:
+            io_codes = flavour == "server_mod"
+        if io_codes and flavour == "upstream":
+            raise ValueError("the upstream open_abb server has no digital I/O codes (96, 97)")
+        if logger_wait_s is None:
+            logger_wait_s = LOGGER_WAIT_S[flavour]
         if time_scale < 0 or accept_delay_s < 0 or logger_wait_s < 0:
             raise ValueError("time_scale, accept_delay_s and logger_wait_s must be >= 0")
         if len(start_flange) != 7:
             raise ValueError("start_flange is x y z q1 q2 q3 q4")
+        self.flavour = flavour
         self.host = host
         self.port = int(port)
         self.logger_port = None if logger_port is None else int(logger_port)
         self.io_codes = io_codes
+        self.bound_outputs = _io_indices(bound_outputs, "bound_outputs")
+        self.bound_inputs = _io_indices(bound_inputs, "bound_inputs")
+        self.io_offline = _io_indices(io_offline, "io_offline")
         self.accept_delay_s = float(accept_delay_s)
         self.time_scale = float(time_scale)
         self.logger_wait_s = float(logger_wait_s)
@@ -535,6 +697,11 @@ class RapidServer:
         self._init_state(start_flange)
         self._commands = self._command_table(io_codes)
         self._init_tasks()
+
+    @property
+    def server_mod(self) -> bool:
+        """True when imitating the project's SERVER.mod (the default flavour)."""
+        return self.flavour == "server_mod"
 
     def _init_state(self, start_flange: Sequence[float]) -> None:
         """The robot at ``start_flange``, the I/O, the records tests read, and the program's defaults."""
@@ -574,7 +741,7 @@ class RapidServer:
             34: ((6,), self._cmd_set_external_axis),
             35: ((7,), self._cmd_circle_point),
             36: ((7,), self._cmd_move_circular),
-            98: ((0,), lambda p: self.robot_info),
+            98: ((0,), self._cmd_robot_info),
             99: ((0,), lambda p: None),
         }
         if io_codes:
@@ -613,9 +780,7 @@ class RapidServer:
         except OSError:
             self.stop()
             raise
-        self._logger_t0 = self._clock()
-        self._logger_date = time.strftime("%Y-%m-%d")
-        self._logger_time = time.strftime("%H:%M:%S")
+        self._start_logger_clock()
         self._threads = [threading.Thread(target=self._motion_task, name=f"rapid-server:{self.port}", daemon=True)]
         if self._log_listener is not None:
             self._threads.append(
@@ -669,7 +834,7 @@ class RapidServer:
             return tuple(float(j) for j in self._state_now()[1])
 
     def restart_program(self) -> None:
-        """The operator's "PP to main": the program runs again with the defaults of note section 2.5.
+        """The operator's "PP to main": the program runs again with the defaults of protocol section 2.
 
         Tool, work object, speed, zone, motion buffer, circle point, external-axis target and parser
         globals are reset; the robot stays where it is; digital outputs keep their values. The current
@@ -751,13 +916,14 @@ class RapidServer:
 
     # -- program state -----------------------------------------------------------------------------------------------
     def _reset_program(self) -> None:
-        """The routine that initialises the defaults (note section 2.5), plus the parser globals."""
+        """The routine that initialises the defaults (``InitDefaults``, protocol section 2), and the parser globals."""
         self.tool: tuple[float, ...] = IDENTITY_FRAME
         self.wobj: tuple[float, ...] = IDENTITY_FRAME
         self.speed: tuple[float, ...] = (100.0, 50.0, 0.0, 0.0)
         self.zone: tuple = (False, _f32(0.3), _f32(0.3), _f32(0.03))
         self.buffer.clear()
         self._circle: tuple[float, ...] = (0.0,) * 7
+        self._circle_set = False  # SERVER.mod's circPointSet
         self._external_axes: tuple[float, ...] = (_f32(9e9),) * 6
         self._code = 0.0
         self._slots: tuple[float, ...] = (0.0,) * N_SLOTS
@@ -825,6 +991,9 @@ class RapidServer:
             client, peer = self._listener.accept()
         except OSError:
             return
+        if self.server_mod:  # AcceptClient closes the listening socket: a second client is refused at once
+            _close(self._listener)
+            self._listener = None
         client.settimeout(2.0)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         with self._lock:
@@ -873,7 +1042,7 @@ class RapidServer:
         """Serve one receive. False ends the session (close, listen again)."""
         with self._lock:
             self.requests.append(bytes(data))
-            parsed = parse_request(data.decode("latin-1"), self._code, self._slots)
+            parsed = parse_request(data.decode("latin-1"), self._code, self._slots, flavour=self.flavour)
             self._notify()
         fault = self._take_fault(parsed.code)
         code_text = num_to_str(parsed.code, 0)
@@ -881,7 +1050,7 @@ class RapidServer:
         if fault is None or fault in _EXECUTING_FAULTS:
             with self._lock:
                 self._code, self._slots = parsed.code, parsed.slots
-            if parsed.too_many:
+            if parsed.too_many:  # upstream only
                 _log.info("runtime error: more than %d parameters; dropping the client", N_SLOTS)
                 return False
             try:
@@ -890,12 +1059,15 @@ class RapidServer:
                 self._stop_program(str(exc))
                 return True
             except _RuntimeError as exc:
-                _log.info("runtime error: %s; dropping the client", exc)
-                return False
+                if not self.server_mod:
+                    _log.info("runtime error: %s; dropping the client", exc)
+                    return False
+                _log.info("runtime error: %s; refused, the session goes on", exc)
+                reply = f"{code_text} 0 "  # HandleRequest's ERROR handler
             if reply is None:  # 99
                 _log.info("close requested (99)")
                 return False
-            if len(reply) > MAX_STRING:
+            if len(reply) > MAX_STRING:  # upstream only: SERVER.mod's ReplyText never builds one
                 _log.info("runtime error: reply %r is longer than %d characters", reply, MAX_STRING)
                 return False
             payload = reply.encode("latin-1")
@@ -926,9 +1098,15 @@ class RapidServer:
         return True
 
     def _dispatch(self, parsed: ParsedRequest) -> str | None:
+        """The reply to a parsed request (None for none); SERVER.mod's ``HandleRequest`` in that flavour.
+
+        A malformed request, an unknown code, a wrong parameter count or a command that refuses its
+        values (:class:`_BadMessage`) is ``<code> 0``. In SERVER.mod a reply whose data would exceed
+        ``MAX_DATA`` characters is ``<code> 0`` too (the command has been carried out all the same).
+        """
         code_text = num_to_str(parsed.code, 0)
         bad = f"{code_text} 0 "
-        if not float(parsed.code).is_integer() or int(parsed.code) not in self._commands:
+        if parsed.count < 0 or not float(parsed.code).is_integer() or int(parsed.code) not in self._commands:
             return bad
         counts, command = self._commands[int(parsed.code)]
         if parsed.count not in counts:
@@ -937,7 +1115,14 @@ class RapidServer:
             data = command(parsed.slots[: parsed.count])
         except _BadMessage:
             return bad
-        return None if data is None else f"{code_text} 1 {data}"
+        if data is None:
+            return None
+        if self.server_mod and len(data) > MAX_DATA:  # AddField: replyTooLong
+            return bad
+        reply = f"{code_text} 1 {data}"
+        if self.server_mod and len(reply) > MAX_STRING:  # ReplyText's guard
+            return bad
+        return reply
 
     def _stop_program(self, reason: str) -> None:
         with self._lock:
@@ -947,7 +1132,15 @@ class RapidServer:
         _log.warning("motion error, the SERVER task stops: %s", reason)
 
     # -- commands ----------------------------------------------------------------------------------------------------
+    # In SERVER.mod a command checks its values first and refuses (_BadMessage) with nothing changed; the
+    # comments name the ``! REFUSE:`` markers of drivers/rapid/SERVER.mod. Upstream takes what parses.
+    def _check_orient(self, p: Sequence[float]) -> None:
+        """``UsableOrient`` on the quaternion of a 7-value pose (SERVER.mod only)."""
+        if self.server_mod and not usable_orient(p[3:7]):
+            raise _BadMessage
+
     def _cmd_set_cartesian(self, p: tuple[float, ...]) -> str:
+        self._check_orient(p)  # 1-orient
         self._move_linear(1, p, self.speed)
         return ""
 
@@ -963,37 +1156,53 @@ class RapidServer:
         return " ".join(num_to_str(v, 2) for v in self.joints())
 
     def _cmd_get_external_axis(self, p: tuple[float, ...]) -> str:
+        """Each stored value with 2 decimals, cut to 8 characters (upstream: always, an error when shorter)."""
         fields = []
         for value in self._external_axes:
             text = num_to_str(value, 2)
-            if len(text) < 8:
+            if len(text) < 8 and not self.server_mod:
                 raise _RuntimeError(f"StrPart past the end of {text!r} (code 5 cuts values to 8 characters)")
             fields.append(text[:8])
         return " ".join(fields)
 
     def _cmd_set_tool(self, p: tuple[float, ...]) -> str:
+        self._check_orient(p)  # 6-orient
         with self._lock:
             self.tool = tuple(p)
         return ""
 
     def _cmd_set_workobject(self, p: tuple[float, ...]) -> str:
+        self._check_orient(p)  # 7-orient
         with self._lock:
             self.wobj = tuple(p)
         return ""
 
     def _cmd_set_speed(self, p: tuple[float, ...]) -> str:
+        if self.server_mod:
+            if not (p[0] > 0 and p[1] > 0):  # 8-speed
+                raise _BadMessage
+            if len(p) == 4 and not (p[2] >= 0 and p[3] >= 0):  # 8-axis-speed
+                raise _BadMessage
         with self._lock:
             self.speed = tuple(p) if len(p) == 4 else (p[0], p[1], *self.speed[2:])
         return ""
 
     def _cmd_set_zone(self, p: tuple[float, ...]) -> str:
+        fine = p[0] == 1
+        if self.server_mod and not fine and not all(v >= 0 for v in p[1:4]):  # 9-zone
+            raise _BadMessage
         with self._lock:
-            self.zone = (True, 0.0, 0.0, 0.0) if p[0] == 1 else (False, p[1], p[2], p[3])
+            self.zone = (True, 0.0, 0.0, 0.0) if fine else (False, p[1], p[2], p[3])
         return ""
 
     def _cmd_buffer_add(self, p: tuple[float, ...]) -> str:
         with self._lock:
-            if len(self.buffer) < BUFFER_CAPACITY:
+            full = len(self.buffer) >= BUFFER_CAPACITY
+        if self.server_mod and full:  # 30-full
+            raise _BadMessage
+        self._check_orient(p)  # 30-orient
+        with self._lock:
+            if not full:  # upstream: a point past the capacity is dropped, and ok 1 all the same
                 self.buffer.append((tuple(p), self.speed))
         return ""
 
@@ -1019,31 +1228,56 @@ class RapidServer:
         return ""
 
     def _cmd_circle_point(self, p: tuple[float, ...]) -> str:
+        self._check_orient(p)  # 35-orient
         with self._lock:
             self._circle = tuple(p)
+            self._circle_set = True
         return ""
 
     def _cmd_move_circular(self, p: tuple[float, ...]) -> str:
+        if self.server_mod and not self._circle_set:  # 36-no-circle-point
+            raise _BadMessage
+        self._check_orient(p)  # 36-orient
         self._move_circular(p, self.speed)
         return ""
 
+    def _cmd_robot_info(self, p: tuple[float, ...]) -> str:
+        """``<serial>*<RobotWare version>*<robot type>``; SERVER.mod's ``SystemInfo`` cuts it to fit ``MAX_DATA``."""
+        if not self.server_mod:
+            return self.robot_info
+        serial, version, kind = [*self.robot_info.split("*", 2), "", ""][:3]
+        info = clip_join(serial, "*")
+        info = clip_join(info, version)
+        info = clip_join(info, "*")
+        return clip_join(info, kind)
+
+    def _io_index(self, value: float, bound: frozenset[int]) -> int:
+        """SERVER.mod's ``IoIndexOk``: a whole index 0-7 whose signal is bound, else refused."""
+        if value < 0 or value > IO_SLOTS - 1:  # io-index-range
+            raise _BadMessage
+        if not float(value).is_integer():  # io-index-fraction
+            raise _BadMessage
+        if int(value) not in bound:  # output-unbound, input-unbound
+            raise _BadMessage
+        if int(value) in self.io_offline:  # runtime-error: SetDO / DInput on a device that is not running
+            raise _RuntimeError(f"the I/O device of index {int(value)} is not running")
+        return int(value)
+
     def _cmd_set_output(self, p: tuple[float, ...]) -> str:
         value = p[0]
-        index = p[1] if len(p) == 2 else 0.0
-        if value not in (0.0, 1.0) or not float(index).is_integer() or index < 0:
+        if value not in (0.0, 1.0):  # 97-value
             raise _BadMessage
+        index = self._io_index(p[1] if len(p) == 2 else 0.0, self.bound_outputs)  # 97-index
         with self._lock:
-            self.outputs[int(index)] = value == 1.0
-            if self.inputs_follow_outputs and int(index) not in self._forced_inputs:
-                self.inputs[int(index)] = value == 1.0
+            self.outputs[index] = value == 1.0
+            if self.inputs_follow_outputs and index not in self._forced_inputs:
+                self.inputs[index] = value == 1.0
         return ""
 
     def _cmd_read_input(self, p: tuple[float, ...]) -> str:
-        index = p[0] if p else 0.0
-        if not float(index).is_integer() or index < 0:
-            raise _BadMessage
+        index = self._io_index(p[0] if p else 0.0, self.bound_inputs)  # 96-index
         with self._lock:
-            return "1" if self.inputs.get(int(index), False) else "0"
+            return "1" if self.inputs.get(index, False) else "0"
 
     # -- motion ------------------------------------------------------------------------------------------------------
     def _state_now(self) -> tuple[np.ndarray, np.ndarray]:
@@ -1187,6 +1421,9 @@ class RapidServer:
                     client, peer = self._log_listener.accept()
                 except OSError:
                     continue
+                if self.server_mod:  # AcceptLoggerClient closes the listening socket: a second client is refused
+                    _close(self._log_listener)
+                    self._log_listener = None
                 client.settimeout(2.0)
                 _log.info("logger client %s connected", peer)
                 try:
@@ -1194,9 +1431,10 @@ class RapidServer:
                     while True:
                         for kind in (0, 1):
                             message = self._logger_message(kind)
-                            if len(message) > MAX_STRING:
+                            if len(message) > MAX_STRING:  # upstream only: LOGGER.mod never builds one
                                 raise _RuntimeError(f"logger message longer than {MAX_STRING} characters")
-                            client.sendall(message.encode())
+                            if message:  # LOGGER.mod skips a message that cannot fit even with fewer decimals
+                                client.sendall(message.encode())
                             self._log_waiter.sleep(self.logger_wait_s)
                 except (_RuntimeError, OSError) as exc:
                     _log.info("logger drops its client: %s", exc)
@@ -1210,14 +1448,39 @@ class RapidServer:
         except _Stop:
             pass
 
+    def _start_logger_clock(self) -> None:
+        """``StartLoggerClock``: the date and time of the messages, and ``<t>`` counting from now."""
+        self._logger_t0 = self._clock()
+        self._logger_date = time.strftime("%Y-%m-%d")
+        self._logger_time = time.strftime("%H:%M:%S")
+
     def _logger_message(self, kind: int) -> str:
-        head = f"# {kind} {self._logger_date} {self._logger_time} {num_to_str(self._clock() - self._logger_t0, 2)}"
-        if kind == 0:
-            pose = self.tcp_pose()
-            fields = [num_to_str(v, 1) for v in pose[:3]] + [num_to_str(v, 3) for v in pose[3:]]
-        else:
-            fields = [num_to_str(v, 2) for v in self.joints()]
-        return " ".join([head, *fields])
+        """One logger message: ``# 0 ...`` (pose) or ``# 1 ...`` (joints); ``""`` when LOGGER.mod sends none.
+
+        Upstream always uses the full decimals (and the message may exceed 80 characters). LOGGER.mod
+        drops decimals until it fits: for a pose x y z 1 -> 0, then the quaternion 3 -> 2, then ``<t>``
+        2 -> 0; for joints 2 -> 1, then ``<t>`` 2 -> 0; and sends nothing when it still does not fit.
+        It restarts its clock (with a new date and time) once ``<t>`` passes 4 000 000 s.
+        """
+        if self.server_mod and self._clock() - self._logger_t0 > LOGGER_CLOCK_LIMIT_S:
+            self._start_logger_clock()
+        t = self._clock() - self._logger_t0
+        values = self.tcp_pose() if kind == 0 else self.joints()
+
+        def build(step: Sequence[int]) -> str:
+            """With the decimals of one step of LOGGER_POSE_DECIMALS or LOGGER_JOINT_DECIMALS."""
+            decimals = [step[0]] * 3 + [step[1]] * 4 if kind == 0 else [step[0]] * 6
+            head = f"# {kind} {self._logger_date} {self._logger_time} {num_to_str(t, step[-1])}"
+            return " ".join([head, *(num_to_str(v, d) for v, d in zip(values, decimals, strict=True))])
+
+        steps = LOGGER_POSE_DECIMALS if kind == 0 else LOGGER_JOINT_DECIMALS
+        if not self.server_mod:
+            return build(steps[0])
+        for step in steps:
+            message = build(step)
+            if len(message) <= MAX_STRING:
+                return message
+        return ""
 
 
 # -- command line ----------------------------------------------------------------------------------------------------
@@ -1228,7 +1491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     return serve(
         argv,
         prog="python -m drivers.emulators.rapid_server",
-        description="Emulator of the open_abb RAPID socket server.",
+        description="Emulator of the ABB controller's RAPID socket server: the project's drivers/rapid/SERVER.mod "
+        "and LOGGER.mod, or with --upstream the upstream open_abb server.",
         verbose_help="log every request and reply to stderr",
         add_arguments=_add_arguments,
         start=_start,
@@ -1236,13 +1500,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
 
 
+def _indices(text: str) -> list[int]:
+    """``"0,1,2"`` -> [0, 1, 2]; ``""`` -> [] (no signal bound)."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of indices 0-7") from None
+
+
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=5000, help="motion port, 0 = a free port (default 5000)")
+    parser.add_argument("--port", type=int, default=SERVER_PORT, help="motion port, 0 = a free port (default 5000)")
     logger_group = parser.add_mutually_exclusive_group()
-    logger_group.add_argument("--logger-port", type=int, default=5001, help="logger port, 0 = a free port")
+    logger_group.add_argument("--logger-port", type=int, default=LOGGER_PORT, help="logger port, 0 = a free port")
     logger_group.add_argument("--no-logger", action="store_true", help="run no logger task")
-    parser.add_argument("--upstream", action="store_true", help="upstream SERVER.mod: no I/O codes 96/97")
+    parser.add_argument(
+        "--upstream",
+        action="store_true",
+        help="imitate the upstream open_abb server (no I/O codes 96/97) instead of drivers/rapid/SERVER.mod",
+    )
+    all_indices = ",".join(str(i) for i in range(IO_SLOTS))
+    parser.add_argument(
+        "--outputs",
+        type=_indices,
+        default=list(range(IO_SLOTS)),
+        metavar="INDICES",
+        help=f"digital output indices with a signal bound in doNames, e.g. 1,2 ('' = none; default {all_indices})",
+    )
+    parser.add_argument(
+        "--inputs",
+        type=_indices,
+        default=list(range(IO_SLOTS)),
+        metavar="INDICES",
+        help=f"digital input indices with a signal bound in diNames (default {all_indices})",
+    )
     parser.add_argument("--time-scale", type=float, default=1.0, help="multiply move durations (0 = instant)")
     parser.add_argument("--accept-delay", type=float, default=0.5, help="seconds between accept and first receive")
 
@@ -1252,7 +1543,9 @@ def _start(args: argparse.Namespace) -> RapidServer:
         args.host,
         args.port,
         None if args.no_logger else args.logger_port,
-        io_codes=not args.upstream,
+        flavour="upstream" if args.upstream else "server_mod",
+        bound_outputs=args.outputs,
+        bound_inputs=args.inputs,
         accept_delay_s=args.accept_delay,
         time_scale=args.time_scale,
     ).start()

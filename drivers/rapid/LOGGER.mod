@@ -18,6 +18,9 @@ MODULE LOGGER
 !
 ! Change from upstream: a message never exceeds 80 characters (the RAPID string limit). When the
 ! values are large, the message is sent with fewer decimals rather than dropping the client.
+!
+! The stream is described in docs/protocols/open_abb.md (section 10); the PC emulator
+! drivers/emulators/rapid_server.py sends the same messages in its default (SERVER.mod) flavour.
 !***********************************************************************************************
 
 

@@ -3,8 +3,9 @@ MODULE SERVER
 !***********************************************************************************************
 ! SERVER.mod - the cell controller's RAPID socket server for the ABB motion task (T_ROB1).
 !
-! It speaks the open_abb protocol (drivers/rapid/README.md; ../shared/notes/open_abb.md),
-! so every client written for the upstream open_abb SERVER.mod keeps working:
+! It speaks the open_abb protocol (described in docs/protocols/open_abb.md; setting up the
+! controller: drivers/rapid/README.md), so every client written for the upstream open_abb
+! SERVER.mod keeps working:
 !
 !   request : <code> <p1> <p2> ... <pn> #     every parameter followed by one space, '#' last
 !   reply   : <code> <ok> <data>              ok = 1 (done) or 0 (refused); no terminator
@@ -17,6 +18,14 @@ MODULE SERVER
 ! Written for RobotWare 6. Needs the option PC Interface (616-1) or Socket Messaging (672-1).
 ! The behaviours this file assumes but which have not been checked on a controller are listed in
 ! drivers/rapid/README.md ("Untested assumptions"); check them in RobotStudio before production.
+!
+! Every place where a request is refused (reply "<code> 0 ") carries a comment
+!   ! REFUSE: <tag> - <what>
+! directly above the statement or condition that refuses. The PC emulator of this server
+! (drivers/emulators/rapid_server.py) must refuse the same requests; the test
+! tests/drivers/emulators/test_server_mod_twin.py reads these markers (and the CASE codes and
+! parameter counts of HandleRequest) and checks each against the emulator. When you add a code
+! or a refusal, add its marker; the test then asks for its twin in the emulator.
 !***********************************************************************************************
 
 
@@ -43,8 +52,9 @@ PERS num serverPort := 5000;
 ! cell profile gives as the tool's vacuum_output / vacuum_input. An empty string "" means "no
 ! signal at this index". A name that does not exist is reported on the FlexPendant at start-up
 ! and its index then refuses requests (reply "97 0 " / "96 0 ") instead of stopping the program.
-! Index 0 of diNames should always name a real input: the PC driver probes with "96 0 #" to find
-! out whether this server (with I/O codes) or the upstream one is running.
+! Index 0 need not name a signal: the PC driver reads input 0 ("96 0 #") once after connecting
+! only to report it ("digital_io" in "cell robot ping"); a refusal there stops nothing. Before a
+! recipe moves anything, the cell reads the very inputs its tools name.
 PERS string doNames{8} := ["doVacuum0","doVacuum1","doVacuum2","doVacuum3",
                            "doVacuum4","doVacuum5","doVacuum6","doVacuum7"];
 PERS string diNames{8} := ["diVacuum0","diVacuum1","diVacuum2","diVacuum3",
@@ -88,8 +98,10 @@ VAR string replyString := "";      ! the whole reply, sent in one SocketSend
 
 ! TRUE when the request just handled ends the session (code 99): no reply is sent and the server
 ! drops the client and waits for a new one. It is set back to FALSE for every request and at the
-! start of every session. (Upstream issue #14: the upstream server set this flag on its error-path
-! reconnect and never cleared it, so the new client's first request was never answered.)
+! start of every session. (Upstream issue #14, fixed upstream: old upstream revisions set this flag
+! on their error-path reconnect and never cleared it, so the new client's first request was never
+! answered. PR #15 fixed it on the fuerte-devel branch, the upstream reference; only the older
+! master and repo_reorg branches still have the bug. This server never had it.)
 VAR bool reconnected := FALSE;
 
 
@@ -275,6 +287,7 @@ PROC HandleRequest(string request)
             ! Linear move to x y z q1 q2 q3 q4 (TCP of the current tool in the current work
             ! object). The reply is sent when MoveL returns.
             IF nParams = 7 THEN
+                ! REFUSE: 1-orient - a target quaternion far from unit length
                 IF UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     target := ParamsToTarget();
                     MoveL target, currentSpeed, currentZone, currentTool \WObj:=currentWobj;
@@ -340,6 +353,7 @@ PROC HandleRequest(string request)
             ! Tool frame x y z q1..q4 relative to the flange. Load stays 0.001 kg at [0,0,0.001].
             ! The whole tool is assigned at once so that the LOGGER task never reads half of it.
             IF nParams = 7 THEN
+                ! REFUSE: 6-orient - a tool quaternion far from unit length
                 IF UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     newTool := [TRUE,[[0,0,0],[1,0,0,0]],[0.001,[0,0,0.001],[1,0,0,0],0,0,0]];
                     newTool.tframe.trans.x := params{1};
@@ -358,6 +372,7 @@ PROC HandleRequest(string request)
             ! Work object: object frame x y z q1..q4 in the robot's base/world frame; the user
             ! frame stays identity.
             IF nParams = 7 THEN
+                ! REFUSE: 7-orient - a work object quaternion far from unit length
                 IF UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     newWobj := [FALSE,TRUE,"",[[0,0,0],[1,0,0,0]],[[0,0,0],[1,0,0,0]]];
                     newWobj.oframe.trans.x := params{1};
@@ -376,11 +391,13 @@ PROC HandleRequest(string request)
             ! Speed: v_tcp v_ori v_leax v_reax, or only v_tcp v_ori. A zero or negative TCP or
             ! orientation speed is refused here instead of failing at the next move.
             IF nParams = 4 OR nParams = 2 THEN
+                ! REFUSE: 8-speed - a TCP or orientation speed of 0 or less
                 IF params{1} > 0 AND params{2} > 0 THEN
                     IF nParams = 2 THEN
                         currentSpeed.v_tcp := params{1};
                         currentSpeed.v_ori := params{2};
                         ok := SERVER_OK;
+                    ! REFUSE: 8-axis-speed - a negative external-axis speed
                     ELSEIF params{3} >= 0 AND params{4} >= 0 THEN
                         currentSpeed.v_tcp := params{1};
                         currentSpeed.v_ori := params{2};
@@ -399,6 +416,7 @@ PROC HandleRequest(string request)
                 IF params{1} = 1 THEN
                     currentZone := [TRUE,0,0,0.3,0,0.3,0.03];
                     ok := SERVER_OK;
+                ! REFUSE: 9-zone - a negative zone size of a fly-by zone
                 ELSEIF params{2} >= 0 AND params{3} >= 0 AND params{4} >= 0 THEN
                     newZone := [FALSE,0.3,0.3,0.3,0.03,0.3,0.03];
                     newZone.pzone_tcp := params{2};
@@ -413,6 +431,8 @@ PROC HandleRequest(string request)
             ! Add a point (as code 1) with the current speed to the buffer. When the buffer is
             ! full the point is refused with ok 0 (upstream dropped it and still said ok 1).
             IF nParams = 7 THEN
+                ! REFUSE: 30-full - the buffer already holds BUFFER_SIZE points
+                ! REFUSE: 30-orient - a point quaternion far from unit length
                 IF bufferCount < BUFFER_SIZE AND UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     bufferCount := bufferCount + 1;
                     bufferTargets{bufferCount} := ParamsToTarget();
@@ -464,6 +484,7 @@ PROC HandleRequest(string request)
         CASE 35:
             ! Store the circle point (as code 1) for the next code 36. No motion.
             IF nParams = 7 THEN
+                ! REFUSE: 35-orient - a circle point quaternion far from unit length
                 IF UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     circPoint := ParamsToTarget();
                     circPointSet := TRUE;
@@ -475,6 +496,8 @@ PROC HandleRequest(string request)
             ! Circular move through the stored circle point to this target. Refused when no
             ! circle point has been stored since the program started.
             IF nParams = 7 THEN
+                ! REFUSE: 36-no-circle-point - no code 35 since the program started
+                ! REFUSE: 36-orient - a target quaternion far from unit length
                 IF circPointSet AND UsableOrient(params{4}, params{5}, params{6}, params{7}) THEN
                     target := ParamsToTarget();
                     MoveC circPoint, target, currentSpeed, currentZone, currentTool \WObj:=currentWobj;
@@ -489,6 +512,7 @@ PROC HandleRequest(string request)
                 IF nParams = 1 THEN
                     ioIndex := params{1};
                 ENDIF
+                ! REFUSE: 96-index - an input index that IoIndexOk refuses
                 IF IoIndexOk(ioIndex, FALSE) THEN
                     AddField NumToStr(ReadDiSlot(ioIndex + 1), 0);
                     ok := SERVER_OK;
@@ -505,7 +529,9 @@ PROC HandleRequest(string request)
                 IF nParams = 2 THEN
                     ioIndex := params{2};
                 ENDIF
+                ! REFUSE: 97-value - a value other than 0 or 1
                 IF ioValue = 0 OR ioValue = 1 THEN
+                    ! REFUSE: 97-index - an output index that IoIndexOk refuses
                     IF IoIndexOk(ioIndex, TRUE) THEN
                         SetDoSlot ioIndex + 1, ioValue;
                         ok := SERVER_OK;
@@ -529,13 +555,15 @@ PROC HandleRequest(string request)
             ENDIF
 
         DEFAULT:
-            ! Unknown code: refused.
+            ! Unknown code (or a code that is not a whole number): refused.
+            ! REFUSE: unknown-code - a code this server does not know
             ok := SERVER_BAD_MSG;
         ENDTEST
     ENDIF
 
     ! A reply that would not fit 80 characters is replaced by a refusal (upstream dropped the
     ! connection). The request has been carried out all the same if it was a command.
+    ! REFUSE: reply-too-long - the reply data would not fit MAX_DATA characters
     IF replyTooLong THEN
         ok := SERVER_BAD_MSG;
         replyData := "";
@@ -545,6 +573,7 @@ ERROR
     ! Any runtime error while handling the request (e.g. a motion error the controller lets the
     ! program handle, or a signal whose I/O device is not running) refuses the request with
     ! "<code> 0 " on the same connection. The session goes on; nothing is retried.
+    ! REFUSE: runtime-error - a runtime error while the request is handled
     TPWrite "SERVER: request failed, error " \Num:=ERRNO;
     ok := SERVER_BAD_MSG;
     replyData := "";
@@ -579,12 +608,14 @@ PROC ParseRequest(string request)
     nParams := -1;
     len := StrLen(request);
     IF len = 0 THEN
+        ! REFUSE: empty-request - nothing received (no client sends this: a receive returns data)
         RETURN;
     ENDIF
 
     ! StrFind returns len + 1 when the character is not there.
     hashPos := StrFind(request, 1, "#");
     IF hashPos > len THEN
+        ! REFUSE: no-hash - no '#' in the request
         RETURN;
     ENDIF
 
@@ -592,10 +623,13 @@ PROC ParseRequest(string request)
     ! the '#' (the token would contain the '#') means the code cannot be read.
     spacePos := StrFind(request, 1, " ");
     IF spacePos = 1 OR spacePos > hashPos THEN
+        ! REFUSE: leading-space - the request starts with a space
+        ! REFUSE: no-code-token - no space before the '#' ends the code
         RETURN;
     ENDIF
     token := StrPart(request, 1, spacePos - 1);
     IF NOT StrToVal(token, tokenValue) THEN
+        ! REFUSE: unreadable-code - the code is not a RAPID number
         RETURN;
     ENDIF
     instructionCode := tokenValue;
@@ -612,15 +646,18 @@ PROC ParseRequest(string request)
         ELSE
             count := count + 1;
             IF count > MAX_PARAMS THEN
+                ! REFUSE: too-many-params - more than MAX_PARAMS parameters
                 allRead := FALSE;
             ELSEIF tokenEnd = tokenStart THEN
                 ! Two spaces in a row: an empty parameter.
+                ! REFUSE: empty-param - an empty parameter (two spaces in a row)
                 allRead := FALSE;
             ELSE
                 token := StrPart(request, tokenStart, tokenEnd - tokenStart);
                 IF StrToVal(token, tokenValue) THEN
                     params{count} := tokenValue;
                 ELSE
+                    ! REFUSE: unreadable-param - a parameter that is not a RAPID number
                     allRead := FALSE;
                 ENDIF
             ENDIF
@@ -658,7 +695,8 @@ ENDPROC
 
 ! "<code> <ok> <data>": the code with 0 decimals, so "03" is echoed as "3". With no data the
 ! reply ends with a space ("1 1 "), as upstream. A reply that would be longer than 80
-! characters becomes "<code> 0 ".
+! characters becomes "<code> 0 " (a guard only: AddField keeps the data of every known code
+! within MAX_DATA, so no request gets here; hence no REFUSE marker).
 FUNC string ReplyText(num code, num okFlag, string data)
     VAR string head;
 
@@ -820,14 +858,18 @@ ENDFUNC
 ! A protocol index (0..7, a whole number) whose signal is bound.
 FUNC bool IoIndexOk(num index, bool isOutput)
     IF index < 0 OR index > MAX_IO - 1 THEN
+        ! REFUSE: io-index-range - an index outside 0 .. MAX_IO - 1
         RETURN FALSE;
     ENDIF
     IF index <> Round(index) THEN
+        ! REFUSE: io-index-fraction - an index that is not a whole number
         RETURN FALSE;
     ENDIF
     IF isOutput THEN
+        ! REFUSE: output-unbound - no output bound at this index (doNames, BindIoSignals)
         RETURN doBound{index + 1};
     ENDIF
+    ! REFUSE: input-unbound - no input bound at this index (diNames, BindIoSignals)
     RETURN diBound{index + 1};
 ENDFUNC
 

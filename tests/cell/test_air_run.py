@@ -145,6 +145,16 @@ def test_a_recipe_that_needs_the_vacuum_is_stopped_at_start_on_a_server_without_
         robot.close()
 
 
+def test_an_air_run_reads_the_real_vacuum_sensors_before_the_arm_moves(tmp_path, capsys):
+    # the controller's diNames bind index 0 only: the panel gripper's sensor (index 1) has no signal
+    with RapidServer(accept_delay_s=0.01, time_scale=0.0, logger_port=None, bound_inputs=(0,)) as s:
+        argv = ["run", MINI, "--sim", "--robot", f"abb://127.0.0.1:{s.port}", "--yes", "--runs", str(tmp_path)]
+        assert main(argv) == 2
+        assert "the vacuum sensor of tool 'panel_gripper' cannot be read" in capsys.readouterr().err
+        assert s.moves == []  # nothing moved
+        assert not any(b.startswith(b"97") for b in s.requests)  # and no output was switched
+
+
 # -- cell robot --------------------------------------------------------------------------------------
 def test_robot_ping_and_pose(server, capsys):
     assert main(["robot", "ping", _url(server)]) == 0

@@ -1,5 +1,9 @@
 """The ABB driver against the project's emulator of the RAPID server, over a loopback socket.
 
+Every test that talks to a server runs against both servers the emulator imitates: the project's
+``drivers/rapid/SERVER.mod`` (its default) and the upstream open_abb server (``flavour="upstream"``);
+a few are about what only one of them does. The protocol: ``docs/protocols/open_abb.md``.
+
 No test measures wall time: where time matters (a move's duration, a reply timeout) the driver and the
 server run on a :class:`FakeClock` the test moves, and the test waits for what the server records.
 """
@@ -13,17 +17,26 @@ import pytest
 from fake_clock import FakeClock
 
 from drivers.abb import ABBLogger, ABBRobot, format_request, parse_reply, pose_from_wire, pose_to_wire
-from drivers.emulators.rapid_server import RapidServer
+from drivers.emulators.rapid_server import FLAVOURS, RapidServer
 from drivers.errors import ConnectionLost, DriverError, DriverTimeout, MotionRefused, ProtocolError
 from vision.poses import pose_difference, pose_from_xyzrpy
 
 GRIPPER = pose_from_xyzrpy([0, 0, 220, 0, 0, 0])
 
 
+@pytest.fixture(params=FLAVOURS)
+def flavour(request) -> str:
+    return request.param
+
+
 @pytest.fixture
-def server():
-    with RapidServer(accept_delay_s=0.01, time_scale=0.0, logger_wait_s=0.01) as s:
+def server(flavour):
+    with RapidServer(flavour=flavour, accept_delay_s=0.01, time_scale=0.0, logger_wait_s=0.01) as s:
         yield s
+
+
+SERVER_MOD = pytest.mark.parametrize("flavour", ["server_mod"])
+UPSTREAM = pytest.mark.parametrize("flavour", ["upstream"])
 
 
 def _robot(server, **kw) -> ABBRobot:
@@ -131,7 +144,7 @@ def test_connect_sets_tool_work_object_speed_and_zone_explicitly_and_reads_pose_
     assert server.tool == (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     assert server.wobj == (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     assert server.zone[0] is True  # a fine point
-    assert r.has_digital_io
+    assert r.has_digital_io is (server.flavour == "server_mod")  # input 0 is bound by default
     r.close()
 
 
@@ -151,9 +164,9 @@ def test_a_linear_move_arrives_in_the_tool_frame_and_the_pose_reads_back(server)
     r.close()
 
 
-def test_a_move_takes_as_long_as_its_length_at_its_speed_and_the_driver_waits_for_it():
+def test_a_move_takes_as_long_as_its_length_at_its_speed_and_the_driver_waits_for_it(flavour):
     clock = FakeClock()  # the controller's and the driver's
-    with RapidServer(accept_delay_s=0.0, time_scale=1.0, logger_port=None, clock=clock) as server:
+    with RapidServer(flavour=flavour, accept_delay_s=0.0, time_scale=1.0, logger_port=None, clock=clock) as server:
         clock.on_advance.append(lambda: server.wake() or pytest.fail("the server did not look at its clock"))
         r = _robot(server, clock=clock)
         T = r.tcp_pose()
@@ -197,6 +210,7 @@ def test_joint_moves_and_joints_read_back(server):
     r.close()
 
 
+@SERVER_MOD
 def test_digital_io_through_the_projects_codes(server):
     r = _robot(server)
     r.set_digital_output(2, True)
@@ -209,15 +223,68 @@ def test_digital_io_through_the_projects_codes(server):
     r.close()
 
 
-def test_the_upstream_server_has_no_io_and_says_so():
-    with RapidServer(accept_delay_s=0.01, time_scale=0.0, logger_port=None, io_codes=False) as s:
+@UPSTREAM
+def test_the_upstream_server_has_no_io_and_says_so(server):
+    r = _robot(server)
+    assert r.has_digital_io is False
+    with pytest.raises(ProtocolError, match=r"upstream open_abb server.*drivers/rapid/SERVER\.mod") as err:
+        r.set_digital_output(1, True)
+    assert err.value.request == "97 1 1 #" and err.value.reply == "97 0 "
+    r.ping()  # a refusal keeps the session
+    r.close()
+
+
+def test_an_index_without_a_signal_is_refused_naming_every_cause():
+    with RapidServer(accept_delay_s=0.01, time_scale=0.0, logger_port=None, bound_outputs=(1,), bound_inputs=(1,)) as s:
         r = _robot(s)
-        assert r.has_digital_io is False
-        with pytest.raises(ProtocolError, match=r"drivers/rapid/SERVER\.mod") as err:
-            r.set_digital_output(1, True)
-        assert err.value.request == "97 1 1 #" and err.value.reply == "97 0 "
-        r.ping()  # a refusal keeps the session
+        assert r.has_digital_io is False  # input 0 has no signal: only reported
+        r.set_digital_output(1, True)
+        assert r.digital_input(1) is True
+        with pytest.raises(ProtocolError, match=r"index 2 has no signal bound in its doNames") as err:
+            r.set_digital_output(2, True)
+        assert err.value.reply == "97 0 " and "upstream" in str(err.value)
+        with pytest.raises(ProtocolError, match=r"index 8 is outside 0-7.*diNames"):  # a vacuum_input of 8
+            r.digital_input(8)
+        r.ping()
         r.close()
+
+
+def test_speeds_and_zones_no_server_can_use_are_refused_before_they_are_sent(server):
+    r = _robot(server)
+    sent = len(server.requests)
+    with pytest.raises(MotionRefused, match=r"0\.1 mm/s"):
+        r.set_speed(0.04)  # 0.0 once rounded: SERVER.mod refuses it, upstream stops at the next move
+    with pytest.raises(MotionRefused, match="orientation speed"):
+        r.set_speed(100.0, rotation_deg_s=0.0)
+    with pytest.raises(MotionRefused, match="0 or more"):
+        r.set_zone(2.0, zone_ori_deg=-0.1)
+    assert len(server.requests) == sent
+    r.set_speed(0.05)  # 0.1 mm/s: taken by both
+    assert server.speed[0] == pytest.approx(0.1)
+    r.close()
+
+
+def test_a_robot_info_the_server_cut_to_80_characters_is_read_whole():
+    info = "S" * 36 + "*" + "V" * 38 + "*IRB 4600"  # SERVER.mod drops the type: no room left after the version
+    with RapidServer(accept_delay_s=0.01, time_scale=0.0, logger_port=None, robot_info=info) as s:
+        r = _robot(s)
+        assert r.robot_info() == ["S" * 36, "V" * 38]
+        r.close()
+
+
+def test_a_second_driver_is_told_the_server_is_busy(server):
+    first = _robot(server)
+    clock = FakeClock()
+    second = ABBRobot("127.0.0.1", server.port, connect_attempts=2, first_reply_timeout_s=0.2, sleep=clock.sleep)
+    if server.flavour == "server_mod":  # nothing listens while a client is served
+        with pytest.raises(ConnectionLost, match="another client is connected"):
+            second.connect()
+        assert clock.slept == pytest.approx([0.2, 0.4])
+    else:  # the connection waits in the backlog, unanswered
+        with pytest.raises(DriverTimeout, match="serving another client"):
+            second.connect()
+    first.ping()
+    first.close()
 
 
 def test_close_ends_the_session_and_the_server_takes_the_next_client(server):
@@ -274,6 +341,19 @@ def test_the_logger_reader_splits_on_hash_and_waits_for_whole_messages():
     assert reader.garbled == 1
 
 
+def test_the_logger_reader_takes_the_fewer_decimals_of_a_message_that_would_not_fit_80_characters():
+    reader = ABBLogger("127.0.0.1", 1)
+    long_pose = (
+        "# 0 2026-12-14 03:00:00 1234.56 -9999000 -10000000 -9999000 0.71 0.00 0.71 0.00"  # LOGGER.mod's fallback
+    )
+    reader.feed(long_pose)
+    assert reader.latest_pose() is None  # 2 decimals could be the start of 3: it waits for the next '#'
+    reader.feed("# 1 2026-12-14 03:00:00 1234 0.0 10.0 20.0 0.0 60.0 0.0# ")
+    T, t, _ = reader.latest_pose()
+    assert T[:3, 3].tolist() == [-9999000, -10000000, -9999000] and t == pytest.approx(1234.56)
+    assert reader.latest_joints()[1] == 1234.0 and reader.garbled == 0
+
+
 # -- failures ----------------------------------------------------------------------------------------
 def test_nothing_listening_is_connection_lost_naming_the_address_after_backing_off():
     clock = FakeClock()
@@ -318,9 +398,11 @@ def test_a_partial_reply_is_a_protocol_error_once_the_reply_timeout_has_passed(s
     r.close()
 
 
-def test_a_reply_split_across_segments_is_reassembled():
+def test_a_reply_split_across_segments_is_reassembled(flavour):
     server_clock, clock = FakeClock(), FakeClock()
-    with RapidServer(accept_delay_s=0.0, time_scale=0.0, logger_port=None, clock=server_clock) as server:
+    with RapidServer(
+        flavour=flavour, accept_delay_s=0.0, time_scale=0.0, logger_port=None, clock=server_clock
+    ) as server:
         server_clock.on_advance.append(lambda: server.wake() or pytest.fail("the server did not look at its clock"))
         r = _robot(server, clock=clock)
         before = r.tcp_pose()

@@ -1,4 +1,9 @@
-"""The open_abb RAPID server emulator, seen from raw sockets (note ``notes/open_abb.md``).
+"""The RAPID server emulator, seen from raw sockets (the protocol: ``docs/protocols/open_abb.md``).
+
+Behaviour both servers share runs against both flavours (the ``server`` fixture is parametrised); what
+differs is tested for each: ``SERVER_MOD`` marks a test of the project's ``drivers/rapid/SERVER.mod``
+flavour (the default), ``UPSTREAM`` one of the upstream open_abb server. That every code and refusal of
+SERVER.mod has its twin here is checked by ``test_server_mod_twin.py``, which reads SERVER.mod.
 
 No test measures wall time. Where time matters (a move's duration, the accept delay) the server runs on a
 :class:`FakeClock` the test moves; "no reply" is shown by what comes next on the wire (a connection's bytes
@@ -24,6 +29,7 @@ import pytest
 from fake_clock import FakeClock
 
 from drivers.emulators.rapid_server import (
+    FLAVOURS,
     GARBAGE,
     IDENTITY_FRAME,
     SPLIT_GAP_S,
@@ -41,6 +47,8 @@ POSE_REPLY = re.compile(r"3 1 (-?\d+\.\d{2} ){3}(-?\d\.\d{3} ){3}-?\d\.\d{3}")
 JOINTS_REPLY = re.compile(r"4 1 (-?\d+\.\d{2} ){5}-?\d+\.\d{2}")
 INFO_REPLY = re.compile(r"98 1 [^*]+\*[^*]+\*[^*]+")
 FAST = {"accept_delay_s": 0.01, "time_scale": 0.0}
+SERVER_MOD = pytest.mark.parametrize("server", ["server_mod"], indirect=True)
+UPSTREAM = pytest.mark.parametrize("server", ["upstream"], indirect=True)
 
 
 # -- helpers ---------------------------------------------------------------------------------------------------------
@@ -136,10 +144,16 @@ def sockets():
         yield open_
 
 
-@pytest.fixture
-def server():
-    with RapidServer(logger_port=None, **FAST) as srv:
+@pytest.fixture(params=FLAVOURS)
+def server(request):
+    with RapidServer(logger_port=None, flavour=request.param, **FAST) as srv:
         yield srv
+
+
+@pytest.fixture(params=FLAVOURS)
+def flavour(request) -> str:
+    """For a test that makes its own server: run it against both."""
+    return request.param
 
 
 @pytest.fixture
@@ -147,7 +161,7 @@ def client(server, sockets):
     return sockets(server.port)
 
 
-# -- parsing: the table of note section 4 ----------------------------------------------------------------------------
+# -- parsing: the table of protocol section 4 ------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -168,7 +182,7 @@ def client(server, sockets):
         ([], "00 # trailing words are harmless", "0 1 "),
     ],
 )
-def test_parsing_rows_of_the_note(client, before, request_, reply):
+def test_parsing_rows_both_servers_answer_alike(client, before, request_, reply):
     for request in before:
         ask(client, request)
     assert ask(client, request_) == reply
@@ -180,13 +194,23 @@ def test_get_cartesian_has_nine_tokens(client):
     assert len(reply.split()) == 9
 
 
-def test_unparsable_parameters_take_stale_slot_values(server, client):
+@UPSTREAM
+def test_upstream_unparsable_parameters_take_stale_slot_values(server, client):
     ask(client, "06 250 0 0 1 0 0 0 #")  # slot 1 := 250
     assert ask(client, "08 abc 55 #") == "8 1 "
     assert server.speed == (250.0, 55.0, 0.0, 0.0)
     for stale in ("1e39", "nan", "0x10", "inf"):
         assert ask(client, f"08 {stale} 60 #") == "8 1 "
         assert server.speed[:2] == (250.0, 60.0)
+
+
+@SERVER_MOD
+def test_server_mod_refuses_a_request_it_cannot_read_completely(server, client):
+    ask(client, "06 250 0 0 1 0 0 0 #")
+    for unreadable in ("abc", "1e39", "nan", "0x10", "inf", ""):
+        assert ask(client, f"08 {unreadable} 60 #") == "8 0 "
+    assert server.speed == (100.0, 50.0, 0.0, 0.0)  # the default, untouched
+    assert ask(client, "03#") == "8 0 "  # the code of a refused request is still the last one read
 
 
 def test_two_requests_in_one_receive_get_one_reply(server, client):
@@ -197,12 +221,20 @@ def test_two_requests_in_one_receive_get_one_reply(server, client):
     assert server.requests[-2] == b"00 #03 #"
 
 
-def test_an_eleventh_parameter_drops_the_client_without_reply(server, client, sockets):
+@UPSTREAM
+def test_upstream_an_eleventh_parameter_drops_the_client_without_reply(server, client, sockets):
     listens = server.listen_count
     send(client, "00 1 2 3 4 5 6 7 8 9 10 11 #")
     assert closed(client)
     again = reconnect(server, listens)
     assert ask(again, "00 #") == "0 1 "
+
+
+@SERVER_MOD
+def test_server_mod_refuses_an_eleventh_parameter_and_goes_on(server, client):
+    assert ask(client, "00 1 2 3 4 5 6 7 8 9 10 11 #") == "0 0 "
+    assert ask(client, "08 1 2 3 4 5 6 7 8 9 10 11 #") == "8 0 "
+    assert ask(client, "00 #") == "0 1 "
 
 
 def test_a_126_byte_request_is_read_as_two_and_answered_twice_with_ok_0(server, client):
@@ -229,8 +261,12 @@ def test_parser_globals_survive_sessions(server, client, sockets):
     client.close()
     second = reconnect(server, listens)
     assert ask(second, "03#") == "6 0 "  # stale code from the previous session
-    assert ask(second, "08 x y #") == "8 1 "  # stale slots from the previous session
-    assert server.speed == (250.0, 40.0, 0.0, 0.0)
+    if server.flavour == "upstream":
+        assert ask(second, "08 x y #") == "8 1 "  # stale slots from the previous session
+        assert server.speed == (250.0, 40.0, 0.0, 0.0)
+    else:
+        assert ask(second, "08 x y #") == "8 0 "  # SERVER.mod never uses a stale slot
+        assert server.speed == (100.0, 50.0, 0.0, 0.0)
 
 
 def test_99_closes_listens_again_and_its_code_is_stale_afterwards(server, client, sockets):
@@ -278,7 +314,7 @@ def test_reply_formats(server, client):
     assert ask(client, "32 #") == "32 1 2.00"  # executing does not clear the buffer
     assert ask(client, "31 #") == "31 1 "
     assert ask(client, "32 #") == "32 1 0.00"
-    assert ask(client, "33 #") == "33 1 "  # an empty buffer: at once (issue #1)
+    assert ask(client, "33 #") == "33 1 "  # an empty buffer: at once (protocol section 6)
     info = ask(client, "98 #")
     assert re.fullmatch(r"98 1 [^*]+\*[^*]+\*[^*]+", info) and len(info) <= 80
 
@@ -301,13 +337,23 @@ def test_zone_fine_is_exactly_1(server, client):
     assert server.zone == (False, 5.0, 6.0, float(np.float32(0.7)))
 
 
-def test_code_5_cuts_values_to_8_characters_and_short_values_drop_the_client(server, client):
+def test_code_5_cuts_values_to_8_characters(server, client):
     assert ask(client, "05 #") == "5 1 " + " ".join(["89999994"] * 6)  # 9E9 as a float32
     assert ask(client, "34 12345.678 -1234.567 100000.5 22222.22 99999.99 -9999.99 #") == "34 1 "
     assert ask(client, "05 #") == "5 1 12345.68 -1234.57 100000.5 22222.22 99999.99 -9999.99"
+
+
+@UPSTREAM
+def test_upstream_code_5_on_short_values_drops_the_client(server, client):
     ask(client, "34 0 0 0 0 0 0 #")
     send(client, "05 #")
     assert closed(client)
+
+
+@SERVER_MOD
+def test_server_mod_code_5_leaves_short_values_whole(server, client):
+    ask(client, "34 0 -550 1.5 0 0 0 #")
+    assert ask(client, "05 #") == "5 1 0.00 -550.00 1.50 0.00 0.00 0.00"
 
 
 @pytest.mark.parametrize(
@@ -317,8 +363,8 @@ def test_code_5_cuts_values_to_8_characters_and_short_values_drop_the_client(ser
         ({"robot_info": "1*2*" + "x" * 80}, [], "98 #"),  # long system info
     ],
 )
-def test_a_reply_over_80_characters_drops_the_client(sockets, kwargs, setup, request_):
-    with RapidServer(logger_port=None, **FAST, **kwargs) as server:
+def test_upstream_a_reply_over_80_characters_drops_the_client(sockets, kwargs, setup, request_):
+    with RapidServer(logger_port=None, flavour="upstream", **FAST, **kwargs) as server:
         client = sockets(server.port)
         for request in setup:
             ask(client, request)
@@ -328,7 +374,7 @@ def test_a_reply_over_80_characters_drops_the_client(sockets, kwargs, setup, req
         assert ask(reconnect(server, listens), "00 #") == "0 1 "
 
 
-def test_buffer_drops_past_512_silently_and_keeps_each_points_speed(server, client):
+def test_buffer_keeps_each_points_speed_and_holds_512(server, client):
     ask(client, "08 100 50 #")
     ask(client, "30 1100 0 900 0 0 1 0 #")
     ask(client, "08 200 60 #")
@@ -340,11 +386,22 @@ def test_buffer_drops_past_512_silently_and_keeps_each_points_speed(server, clie
         (33, (1200.0, 0.0, 900.0, 0.0, 0.0, 1.0, 0.0), (200.0, 60.0, 0.0, 0.0)),
     ]
     assert numbers(ask(client, "03 #"))[:3] == [1200.0, 0.0, 900.0]
-    for _ in range(511):
+    for _ in range(510):  # 2 + 510 = 512 points
         assert ask(client, "30 1000 0 900 0 0 1 0 #") == "30 1 "
     assert ask(client, "32 #") == "32 1 512.00"
-    assert ask(client, "30 1000 0 900 0 0 1 0 #") == "30 1 "  # full: ok, dropped
+    full = "30 1 " if server.flavour == "upstream" else "30 0 "  # upstream: ok 1, and the point dropped
+    assert ask(client, "30 1000 0 900 0 0 1 0 #") == full
     assert ask(client, "32 #") == "32 1 512.00"
+
+
+def test_server_mod_refuses_a_reply_that_does_not_fit_and_cuts_the_robot_info(sockets):
+    with RapidServer(logger_port=None, robot_info="1*2*" + "x" * 80, **FAST) as server:
+        client = sockets(server.port)
+        assert ask(client, "07 1E13 1E13 1E13 1 0 0 0 #") == "7 1 "
+        assert ask(client, "03 #") == "3 0 "  # absurd coordinates: refused, the session goes on
+        info = ask(client, "98 #")
+        assert info == "98 1 1*2*" + "x" * 71 and len(info) == 80
+        assert ask(client, "00 #") == "0 1 "
 
 
 # -- frames, joints, motion ------------------------------------------------------------------------------------------
@@ -466,15 +523,18 @@ def test_fly_by_replies_early_and_get_cartesian_is_short_of_the_target(sockets):
 
 
 @pytest.mark.parametrize(
-    ("setup", "request_"),
+    ("server", "setup", "request_"),
     [
-        ([], "01 3000 0 0 0 0 1 0 #"),  # flange outside reach
-        ([], "01 1000 0 1000 0.5 0 0.5 0 #"),  # |q|^2 = 0.5
-        (["08 0 50 #"], "01 1000 0 900 0 0 1 0 #"),  # zero speed, accepted by 08, fails at the move
-        ([], "36 1000 100 900 0 0 1 0 #"),  # 36 without a 35: all-zero circle point
-        (["06 0 0 0 0 0 0 0 #"], "01 1000 0 900 0 0 1 0 #"),  # the tool quaternion is unusable
+        ("server_mod", [], "01 3000 0 0 0 0 1 0 #"),  # flange outside reach
+        ("server_mod", ["35 1090 0 950 0 0 1 0 #"], "36 1190 0 950 0 0 1 0 #"),  # in line with the start (990 0 950)
+        ("upstream", [], "01 3000 0 0 0 0 1 0 #"),
+        ("upstream", [], "01 1000 0 1000 0.5 0 0.5 0 #"),  # |q|^2 = 0.5
+        ("upstream", ["08 0 50 #"], "01 1000 0 900 0 0 1 0 #"),  # zero speed, accepted by 08, fails at the move
+        ("upstream", [], "36 1000 100 900 0 0 1 0 #"),  # 36 without a 35: all-zero circle point
+        ("upstream", ["06 0 0 0 0 0 0 0 #"], "01 1000 0 900 0 0 1 0 #"),  # the tool quaternion is unusable
     ],
-    ids=["reach", "quaternion", "zero-speed", "36-without-35", "tool-quaternion"],
+    ids=["reach", "circle-in-line", "upstream-reach", "quaternion", "zero-speed", "36-without-35", "tool-quaternion"],
+    indirect=["server"],
 )
 def test_a_motion_error_stops_the_program_until_restart(server, client, setup, request_):
     for request in ["06 0 0 50 1 0 0 0 #", "07 10 0 0 1 0 0 0 #", "09 0 5 5 0.5 #", "08 200 100 #", *setup]:
@@ -504,6 +564,7 @@ def test_a_motion_error_stops_the_program_until_restart(server, client, setup, r
 # -- digital I/O extension -------------------------------------------------------------------------------------------
 
 
+@SERVER_MOD
 def test_io_codes_set_outputs_and_inputs_follow_them(server, client):
     assert ask(client, "96 #") == "96 1 0"
     assert ask(client, "97 1 #") == "97 1 "
@@ -517,9 +578,37 @@ def test_io_codes_set_outputs_and_inputs_follow_them(server, client):
     ask(client, "97 0 3 #")
     ask(client, "97 1 3 #")
     assert ask(client, "96 3 #") == "96 1 0"  # set_input wins over the output
-    for bad in ("97 2 #", "97 1 -1 #", "97 1 0.5 #", "97 #", "97 1 2 3 #", "96 1 2 #", "96 -1 #"):
+    for bad in ("97 2 #", "97 1 -1 #", "97 1 0.5 #", "97 #", "97 1 2 3 #", "96 1 2 #", "96 -1 #", "97 1 8 #", "96 8 #"):
         assert ask(client, bad) == f"{bad[:2]} 0 "
+    assert ask(client, "97 1 12 #") == "97 0 "  # no index beyond SERVER.mod's eight
     assert server.outputs == {0: True, 3: True}
+
+
+def test_server_mod_refuses_an_index_with_no_signal_bound_or_whose_device_is_down(sockets):
+    with RapidServer(logger_port=None, bound_outputs=(1, 2), bound_inputs=(1,), io_offline=(2,), **FAST) as server:
+        client = sockets(server.port)
+        assert ask(client, "96 #") == "96 0 "  # index 0 has no input: the driver only reports it
+        assert ask(client, "97 1 #") == "97 0 "
+        assert ask(client, "97 1 1 #") == "97 1 "
+        assert ask(client, "96 1 #") == "96 1 1"
+        assert ask(client, "96 2 #") == "96 0 "
+        assert ask(client, "97 1 2 #") == "97 0 "  # bound, but SetDO fails: the error handler refuses it
+        assert ask(client, "00 #") == "0 1 "  # and the session goes on
+        assert server.outputs == {1: True}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"flavour": "upstream", "io_codes": True}, "no digital I/O"),
+        ({"bound_outputs": (8,)}, "not an I/O index"),
+        ({"bound_inputs": (0.5,)}, "not an I/O index"),
+        ({"flavour": "server.mod"}, "unknown flavour"),
+    ],
+)
+def test_what_no_server_has_is_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RapidServer(logger_port=None, **kwargs)
 
 
 def test_inputs_that_do_not_follow_outputs(sockets):
@@ -531,8 +620,9 @@ def test_inputs_that_do_not_follow_outputs(sockets):
         assert ask(client, "96 #") == "96 1 1"
 
 
-def test_upstream_server_has_no_io_codes(sockets):
-    with RapidServer(logger_port=None, io_codes=False, **FAST) as server:
+@pytest.mark.parametrize("kwargs", [{"flavour": "upstream"}, {"io_codes": False}], ids=["upstream", "no-io-codes"])
+def test_a_server_without_io_codes_refuses_them(sockets, kwargs):
+    with RapidServer(logger_port=None, **kwargs, **FAST) as server:
         client = sockets(server.port)
         assert ask(client, "97 1 #") == "97 0 "
         assert ask(client, "96 #") == "96 0 "
@@ -542,9 +632,9 @@ def test_upstream_server_has_no_io_codes(sockets):
 # -- connection lifecycle --------------------------------------------------------------------------------------------
 
 
-def test_the_first_reply_comes_after_the_default_accept_delay(sockets):
+def test_the_first_reply_comes_after_the_default_accept_delay(sockets, flavour):
     clock = FakeClock()
-    with RapidServer(logger_port=None, time_scale=0.0, clock=clock) as server:
+    with RapidServer(logger_port=None, flavour=flavour, time_scale=0.0, clock=clock) as server:
         client = sockets(server.port)
         send(client, "00 #")
         assert server.wait_until(lambda: server.accept_count == 1)
@@ -556,7 +646,8 @@ def test_the_first_reply_comes_after_the_default_accept_delay(sockets):
         assert read(client) == b"0 1 "
 
 
-def test_a_second_client_connects_but_is_never_served_concurrently(server, sockets):
+@UPSTREAM
+def test_upstream_a_second_client_connects_but_is_never_served_concurrently(server, sockets):
     first = sockets(server.port)
     assert ask(first, "00 #") == "0 1 "
     second = sockets(server.port)  # the listening socket stays open: connect succeeds
@@ -570,6 +661,20 @@ def test_a_second_client_connects_but_is_never_served_concurrently(server, socke
     assert server.accept_count == 2
 
 
+@SERVER_MOD
+def test_server_mod_refuses_a_second_client_at_once(server, sockets):
+    first = sockets(server.port)
+    assert ask(first, "00 #") == "0 1 "
+    with pytest.raises(ConnectionRefusedError):
+        connect(server.port)  # nothing listens while a client is served
+    assert ask(first, "00 #") == "0 1 "
+    listens = server.listen_count
+    first.close()
+    second = reconnect(server, listens)
+    assert ask(second, "00 #") == "0 1 "
+    assert server.accept_count == 2
+
+
 # -- logger port -----------------------------------------------------------------------------------------------------
 
 
@@ -578,16 +683,22 @@ def _messages(data: bytes) -> list[list[str]]:
     return [m.split() for m in data.decode().split("#")[1:-1]]
 
 
-def test_logger_stream_and_the_80_character_drop(sockets):
-    with RapidServer(logger_wait_s=0.01, **FAST) as server:
-        log = sockets(server.logger_port)
-        data = b""
-        while len(_messages(data)) < 6:
-            chunk = read(log)
-            assert chunk
-            data += chunk
-        messages = _messages(data)
-        assert len(messages) >= 6 and b"\n" not in data
+def _logger_messages(log: socket.socket, n: int) -> list[list[str]]:
+    data = b""
+    while len(_messages(data)) < n:
+        chunk = read(log)
+        assert chunk
+        data += chunk
+    assert b"\n" not in data
+    return _messages(data)
+
+
+def test_logger_stream(sockets, flavour):
+    with RapidServer(flavour=flavour, logger_wait_s=0.01, **FAST) as server:
+        idle = RapidServer(flavour=flavour, logger_port=None)
+        idle.stop()
+        assert idle.logger_wait_s == {"server_mod": 0.01, "upstream": 0.1}[flavour]  # each loggerWaitTime
+        messages = _logger_messages(sockets(server.logger_port), 6)
         assert [m[0] for m in messages[:4]] in (["0", "1", "0", "1"], ["1", "0", "1", "0"])
         assert {(m[1], m[2]) for m in messages} == {(messages[0][1], messages[0][2])}  # fixed at start
         assert re.fullmatch(r"\d{4}-\d\d-\d\d", messages[0][1]) and re.fullmatch(r"\d\d:\d\d:\d\d", messages[0][2])
@@ -602,6 +713,11 @@ def test_logger_stream_and_the_80_character_drop(sockets):
         assert [float(v) for v in pose[4:]] == pytest.approx(server.tcp_pose(), abs=0.051)
         assert [float(v) for v in joints[4:]] == pytest.approx(server.joints(), abs=0.006)
 
+
+def test_upstream_logger_drops_its_client_on_a_message_over_80_characters(sockets):
+    with RapidServer(flavour="upstream", logger_wait_s=0.01, **FAST) as server:
+        log = sockets(server.logger_port)
+        assert read(log).startswith(b"# ")
         motion = sockets(server.port)
         listens = server.logger_listen_count
         ask(motion, "07 10000000 10000000 10000000 1 0 0 0 #")  # the Cartesian message grows past 80
@@ -614,6 +730,30 @@ def test_logger_stream_and_the_80_character_drop(sockets):
         assert server.wait_until(lambda: server.logger_listen_count > listens)
         ask(motion, "07 0 0 0 1 0 0 0 #")
         assert read(sockets(server.logger_port)).startswith(b"# 0 ")
+
+
+def test_server_mod_logger_sends_fewer_decimals_rather_than_over_80_characters(sockets):
+    with RapidServer(logger_wait_s=0.01, **FAST) as server:
+        motion = sockets(server.port)
+        ask(motion, "07 10000000 10000000 10000000 1 0 0 0 #")  # 1 decimal would make 85 characters
+        log = sockets(server.logger_port)
+        messages = _logger_messages(log, 4)
+        pose = next(m for m in messages if m[0] == "0")
+        assert [re.fullmatch(r"-?\d+", v) is not None for v in pose[4:7]] == [True] * 3  # x y z with 0 decimals
+        assert all(re.fullmatch(r"-?\d\.\d{3}", v) for v in pose[7:])  # the quaternion keeps its 3
+        assert len("# " + " ".join(pose)) <= 80
+        assert float(pose[4]) == pytest.approx(-9999000.0, abs=0.5)
+        ask(motion, "07 -1E13 -1E13 -1E13 1 0 0 0 #")  # no decimals are few enough: no pose message is sent
+        n = server.logger_listen_count
+        data = b""
+        while [m[0] for m in _messages(data)][-3:] != ["1", "1", "1"]:  # the joints go on alone
+            chunk = read(log)
+            assert chunk, "the logger dropped its client"
+            data += chunk
+        assert all(len("# " + " ".join(m)) <= 80 for m in _messages(data))
+        assert server.logger_listen_count == n
+        with pytest.raises(ConnectionRefusedError):  # one logger client at a time
+            connect(server.logger_port)
 
 
 # -- injected faults -------------------------------------------------------------------------------------------------
@@ -731,9 +871,17 @@ def test_stop_is_idempotent_and_start_twice_is_refused():
 # -- command line ----------------------------------------------------------------------------------------------------
 
 
-def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
+@pytest.mark.parametrize(
+    ("options", "exchanges"),
+    [
+        (["--upstream"], [("97 1 #", "97 0 "), ("08 0 50 #", "8 1 ")]),  # no I/O, speed 0 taken
+        (["--outputs", "1,2", "--inputs", ""], [("97 1 1 #", "97 1 "), ("97 1 #", "97 0 "), ("96 1 #", "96 0 ")]),
+    ],
+    ids=["upstream", "server-mod"],
+)
+def test_cli_prints_its_ports_serves_and_stops_on_sigterm(options, exchanges):
     command = [sys.executable, "-m", "drivers.emulators.rapid_server", "--port", "0", "--logger-port", "0"]
-    command += ["--accept-delay", "0.01", "--time-scale", "0", "--upstream", "-v"]
+    command += ["--accept-delay", "0.01", "--time-scale", "0", *options, "-v"]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines: list[str] = []
@@ -746,12 +894,13 @@ def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
         port, logger_port = int(match[1]), int(match[2])
         with contextlib.closing(connect(port)) as client:
             assert ask(client, "00 #") == "0 1 "
-            assert ask(client, "97 1 #") == "97 0 "  # --upstream
+            for request, reply in exchanges:
+                assert ask(client, request) == reply
         with contextlib.closing(connect(logger_port)) as log:
             assert read(log).startswith(b"# ")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=WAIT_S) == 0
-        assert "97 1 #" in proc.stderr.read()
+        assert exchanges[0][0] in proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -763,3 +912,5 @@ def test_cli_prints_its_ports_serves_and_stops_on_sigterm():
 def test_cli_refuses_bad_input(capsys):
     assert main(["--port", "0", "--no-logger", "--time-scale", "-1"]) == 2
     assert capsys.readouterr().err.startswith("ValueError: ")
+    assert main(["--port", "0", "--no-logger", "--outputs", "0,9"]) == 2
+    assert "not an I/O index" in capsys.readouterr().err
