@@ -1,6 +1,6 @@
 """The Intel RealSense D435 behind the :class:`~drivers.protocols.Camera` protocol (``pyrealsense2`` 2.59).
 
-One code path for every source (``../shared/notes/realsense.md``, section 5): a live camera (by serial,
+One code path for every source (``docs/protocols/realsense.md``, section 2): a live camera (by serial,
 or the only one attached), or a recording played back. Only the ``rs.config`` differs; everything
 from ``pipeline.start(config)`` on is the same code: the active profile, depth scale and colour
 intrinsics, the optional post-processing filters, ``rs.align`` of depth to colour, the frame loop and
@@ -10,7 +10,7 @@ shutdown.
   real time switched off on the device the config resolves to, *before* ``pipeline.start`` (it reuses
   that device), so every frame is delivered, paced by the reader. Measured here over 1000 playbacks,
   this never lost or mismatched a frame after the first; 5 lost the very first frameset (the
-  pipeline's syncer releases the first depth and colour frames singly). The note's
+  pipeline's syncer releases the first depth and colour frames singly; section 10). The
   ``pause(); set_real_time(False); resume()`` after ``start`` lost up to 8 leading frames in 17 of 100
   playbacks at 848x480. The end of the file raises :class:`EndOfRecording`
   (:meth:`RealSenseCamera.frames` just stops there).

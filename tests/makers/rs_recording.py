@@ -30,8 +30,8 @@ non-zero coefficients; they are then recorded in the intrinsics *only* (the imag
 image, so it does not follow them). Use that only to test that the coefficients survive recording and
 playback, never for geometry.
 
-How it follows ``shared/notes/realsense.md`` (pyrealsense2 2.59.1) and the pitfalls it avoids
--------------------------------------------------------------------------------------------
+How it follows ``docs/protocols/realsense.md`` (sections 12 and 13; pyrealsense2 2.59.1) and the pitfalls it avoids
+-------------------------------------------------------------------------------------------------------------------
 - A new ``rs.software_video_frame`` for every frame (re-assigning ``pixels`` on one object is a double
   free), with ``pixels`` from ``np.ascontiguousarray`` of the exact dtype and shape (the binding copies
   raw memory and ignores strides), ``bpp`` and ``stride`` set, every array checked here because the SDK
@@ -59,12 +59,13 @@ How it follows ``shared/notes/realsense.md`` (pyrealsense2 2.59.1) and the pitfa
       cfg.resolve(pipe).get_device().as_playback().set_real_time(False)
       profile = pipe.start(cfg)
 
-  ``pb.pause(); pb.set_real_time(False); pb.resume()`` straight after ``pipe.start()`` (the note's
-  sequence) races with the playback thread, which starts in real time: on 848x480 recordings of this
-  module it lost the first frames (up to 8) or mismatched the first pair in 17 of 100 runs. With real
-  time off before the start, no run of 1,000 lost a later frame or mismatched a pair; what remains is
-  a rarer race in the pipeline itself: 5 of the 1,000 lost the first frameset (probably its syncer
-  releasing the first depth and colour frames singly: the pipeline publishes only complete sets).
+  ``pb.pause(); pb.set_real_time(False); pb.resume()`` straight after ``pipe.start()`` (the sequence
+  first tried; ``docs/protocols/realsense.md``, section 10) races with the playback thread, which starts
+  in real time: on 848x480 recordings of this module it lost the first frames (up to 8) or mismatched
+  the first pair in 17 of 100 runs. With real time off before the start, no run of 1,000 lost a later
+  frame or mismatched a pair; what remains is a rarer race in the pipeline itself: 5 of the 1,000 lost
+  the first frameset (probably its syncer releasing the first depth and colour frames singly: the
+  pipeline publishes only complete sets).
   Readers must tolerate a missing first frameset (the file does hold it: a second playback delivers it).
 - A software device added to an ``rs.context`` vanishes from ``query_devices()`` at once (the context
   keeps only a weak pointer): :func:`make_context_device` holds the device list handed to the
