@@ -27,6 +27,7 @@ course filled all long and all short, at the row's start and end.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -157,11 +158,24 @@ def _flange_cam(report: _Report, profile: CellProfile, profile_path: Path) -> np
         if not path.exists():
             return None if cam.T_tcp_cam is None else T_flange_tcp @ pose_from_xyzrpy(cam.T_tcp_cam)
         try:
-            return T_flange_tcp @ load_calibration(path, camera_serial=cam.serial, tool=cam.tool).T_tcp_cam
+            # a profile without camera.serial learns it from the camera once connected (the run checks it then);
+            # here the file's own serial stands in, so everything else of the file is checked before motion
+            serial = cam.serial if cam.serial is not None else _file_serial(path)
+            return T_flange_tcp @ load_calibration(path, camera_serial=serial, tool=cam.tool).T_tcp_cam
         except (CellError, OSError, ValueError) as exc:
             report.add("profile", ("camera", "calibration"), f"calibration file {cam.calibration}: {exc}")
             return None
     return None if cam.T_tcp_cam is None else T_flange_tcp @ pose_from_xyzrpy(cam.T_tcp_cam)
+
+
+def _file_serial(path: Path) -> str:
+    """The camera serial a calibration file says it was made for ("" when it says none)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return ""
+    serial = data.get("camera_serial") if isinstance(data, dict) else None
+    return serial if isinstance(serial, str) else ""
 
 
 def _down(x: float, y: float, z: float, yaw: float) -> np.ndarray:

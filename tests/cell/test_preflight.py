@@ -224,3 +224,22 @@ def test_a_part_too_small_for_the_tools_cups_is_refused(tmp_path, capsys):
         "8: tasks[0].materials[0]",
         ["tool 'cladding_tool' cannot hold a brick (100 x 100 mm): its cup at [-75.0, 0.0] mm"],
     )
+
+
+def test_a_profile_naming_a_calibration_file_validates_without_a_serial_and_is_checked_for_its_tool(tmp_path, capsys):
+    import numpy as np
+
+    from vision.calibration import SingleShotCalibration, save_calibration
+
+    result = SingleShotCalibration(np.eye(4), np.eye(4), 0.01, 0.02, 54, "pnp")
+    for tool in ("cladding_tool", "panel_gripper"):
+        save_calibration(tmp_path / f"{tool}.json", result, camera_serial="SIM-D435-0001", tool=tool, date="2026-12-18")
+    text = ABB.read_text().replace("T_tcp_cam: [0, 60, -120, 0, 0, 90]", "calibration: cladding_tool.json")
+    assert "calibration: cladding_tool.json" in text
+    profile = _write(tmp_path, text, "cell.yaml")
+    assert main(["validate", str(profile)]) == 0  # no camera.serial: the file's own stands in until connect
+    assert main(["validate", str(_write(tmp_path, WALL.replace(str(ABB), str(profile))))]) == 0
+    capsys.readouterr()
+    wrong = _write(tmp_path, text.replace("cladding_tool.json", "panel_gripper.json"), "wrong.yaml")
+    assert main(["validate", str(wrong)]) == 2
+    assert "camera.calibration: calibration file panel_gripper.json" in capsys.readouterr().err
