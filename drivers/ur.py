@@ -2,11 +2,11 @@
 
 Why a child process
 -------------------
-What ``../shared/notes/ur_rtde.md`` found (sections 2.7, 3.1; ur-rtde 1.6.5 against the loopback emulator):
+What the project found of ur-rtde 1.6.5 against a controller emulator (``docs/protocols/ur_rtde.md``, section 6):
 
 - When the controller closes the RTDE connection (a controller restart, a cable pull, the RTDE server dropping
   a slow client), ur-rtde's control interface reconnects on its own from a background thread, and the Python
-  process died with **SIGSEGV** within about 0.5 s, 5 runs out of 5. In-process, that would take the whole cell
+  process died with **SIGSEGV** within 3 s, 5 runs out of 5. In-process, that would take the whole cell
   controller down mid-run, without its checkpoint.
 - The control interface's constructor holds the GIL while it waits (up to 60 s in URCap mode): every other thread
   of the process freezes. Its own timeouts are long (300 s for a move), and after a drop its getters keep
@@ -49,6 +49,16 @@ joint speed (:func:`drivers.ur_worker.joint_speed_for_tcp_speed`: the TCP never 
 1.05 rad/s). Digital channels follow ur-rtde's ``getDigitalOutState``: 0-7 standard, 8-15 configurable,
 16-17 tool (16 = tool output 0); an output is set, then checked in fresh data (the IO interface has no
 acknowledgement).
+
+Reachability
+------------
+Before a move the worker checks the target with the controller where it can: ``getInverseKinematicsHasSolution``
+exists in ur-rtde's control script only on PolyScope 5.10 and later (e-Series) and 3.15 and later (CB3), so the
+version is read from the dashboard (``PolyscopeVersion``) at connect; on any other version the target is checked
+against the limits the driver knows (the flange within ``reach_mm`` of the base, the joints of a joint move within
+±360°) and the controller's safety limits, and :meth:`URRobot.connect` logs once (a warning) that the controller
+cannot tell reachability. :attr:`URRobot.reachability_check` says which it is (:mod:`drivers.ur_worker`, and
+``docs/protocols/ur_rtde.md``, section 5, for the versions).
 
 Recovery
 --------
@@ -141,7 +151,8 @@ class URRobot:
     motion_timeout_factor:
         A move's deadline is its estimated duration times this, plus ``command_timeout_s``.
     reach_mm:
-        The arm's reach (1300 for a UR10/UR10e, 850 for a UR5e), the lever arm of the joint speed conversion.
+        The arm's reach (1300 for a UR10/UR10e, 850 for a UR5e), the lever arm of the joint speed conversion, and
+        on a controller that cannot tell reachability the farthest a target's flange may be from the base.
     frequency_hz:
         RTDE frequency; -1 lets ur-rtde choose (500 Hz e-Series, 125 Hz CB3).
     """
@@ -167,6 +178,8 @@ class URRobot:
         self.reach_mm = float(reach_mm)
         self.frequency_hz = float(frequency_hz)
         self.controller_version: str | None = None
+        self.reachability_check: str | None = None  # "inverse kinematics" or "safety limits", once connected
+        self._reachability_logged: str | None = None
         self._lock = threading.RLock()
         self._process: Any = None
         self._conn: Any = None
@@ -218,12 +231,21 @@ class URRobot:
                 self._state, self._reason = "new", f"the last connect() failed: {exc}"
                 raise
             self._state, self._reason = "connected", ""
-            self.controller_version = info.get("controller_version")
+            self._note_controller(info)
             log.info(
                 "%s: connected (controller %s, worker pid %s)", self.name, self.controller_version, self.worker_pid
             )
             if self._tool is not None:  # a fresh session: the controller's TCP is the installation's again
                 self._request("set_tool", self._tool, self.command_timeout_s)
+
+    def _note_controller(self, info: dict) -> None:
+        """Keep the controller's version and how targets are checked; say once why the controller cannot tell."""
+        self.controller_version = info.get("controller_version")
+        self.reachability_check = info.get("reachability_check")
+        note = info.get("reachability_note")
+        if note and note != self._reachability_logged:
+            log.warning("%s: %s", self.name, note)
+        self._reachability_logged = note
 
     def close(self) -> None:
         """Stop the child cleanly (it disconnects every interface); safe to call twice, and after a crash."""
@@ -446,12 +468,13 @@ class URRobot:
 
     def status(self) -> dict:
         """robot_mode, safety_mode, runtime_state (numbers and names), protective_stopped, emergency_stopped,
-        program_running, controller_timestamp_s, connected, fresh, speed_scaling, tool."""
+        program_running, controller_timestamp_s, connected, fresh, speed_scaling, tool, reachability_check."""
         return self._call("status")
 
     def ping(self) -> dict:
-        """``controller_version`` (when the dashboard gave it), ``controller_timestamp_s`` and ``round_trip_ms``
-        (this process to the child to one fresh sample of the controller and back)."""
+        """``controller_version`` (when the dashboard gave it), ``reachability_check`` (``"inverse kinematics"`` or
+        ``"safety limits"``), ``controller_timestamp_s`` and ``round_trip_ms`` (this process to the child to one
+        fresh sample of the controller and back)."""
         t0 = time.monotonic()
         reply = self._call("ping")
         reply["round_trip_ms"] = (time.monotonic() - t0) * 1000.0
@@ -484,6 +507,7 @@ class URRobot:
             self._state, self._reason = "new", f"the last unlock failed: {exc}"
             raise
         self._state, self._reason = "connected", ""
+        self._note_controller(done.pop("controller", {}))
         if self._tool is not None:
             self._request("set_tool", self._tool, self.command_timeout_s)
         return done

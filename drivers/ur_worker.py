@@ -24,13 +24,26 @@ level in fresh data within ``io_timeout_s``.
 Checks
 ------
 ur-rtde reports most motion failures by returning ``False``, and its getters keep returning the last values after
-the connection dropped, so every result is checked. Before a move: both RTDE links up, fresh data (the
-controller timestamp advances), no safety stop, the arm running, the control script running, the target
-reachable. After ``False``: safety stop -> :class:`SafetyStop`; control script stopped ->
-:class:`MotionRefused` (unreachable pose or singularity on the way); else :class:`MotionRefused`. After ``True``:
-the TCP read back (fresh) within 1 mm / 0.5 deg of the target. ur-rtde's ``RuntimeError`` / ``ValueError``
-become the project's errors at the call (``raise ... from exc``). ``reconnect()`` is never called: a session
-that lost its link is thrown away and the parent starts a fresh process.
+the connection dropped (``docs/protocols/ur_rtde.md``, section 6), so every result is checked. Before a move:
+both RTDE links up, fresh data (the controller timestamp advances), no safety stop, the arm running, the control
+script running, the target reachable (next section). After ``False``: safety stop -> :class:`SafetyStop`; control
+script stopped -> :class:`MotionRefused` (unreachable pose or singularity on the way); else :class:`MotionRefused`.
+After ``True``: the TCP read back (fresh) within 1 mm / 0.5 deg of the target. ur-rtde's ``RuntimeError`` /
+``ValueError`` become the project's errors at the call (``raise ... from exc``). ``reconnect()`` is never called:
+a session that lost its link is thrown away and the parent starts a fresh process.
+
+Reachability and the controller's version
+-----------------------------------------
+ur-rtde's control script has ``get_inverse_kin_has_solution`` only on PolyScope 5.10 and later (e-Series) and 3.15
+and later (CB3): for any other version ur-rtde drops those script lines before the upload, and
+``getInverseKinematicsHasSolution`` then reads whatever ``output_int_register_1`` last held (often the ``True`` of
+the previous ``isPoseWithinSafetyLimits``). So :meth:`URSession.connect` asks the dashboard for the version
+(``PolyscopeVersion``, :func:`parse_controller_version`) and :func:`controller_checks_reachability` decides: where
+the script has it, a target is refused when the controller finds no inverse kinematics solution; elsewhere it is
+checked against the limits the driver knows (the flange within ``reach_mm`` of the base; for a joint move, the
+joints within ±360°), and the session says so once in its connect reply (``reachability_note``, which the parent
+logs). The controller's ``isPoseWithinSafetyLimits`` is asked on every version. ``docs/protocols/ur_rtde.md``
+(section 5) has the versions and what needs which.
 
 Recovery
 --------
@@ -55,6 +68,7 @@ import math
 import multiprocessing
 import os
 import pickle
+import re
 import signal
 import sys
 import time
@@ -84,6 +98,9 @@ MAX_JOINT_SPEED_RAD_S = 1.05  # ur-rtde's default joint speed: the cap of move_j
 MAX_JOINT_ACCELERATION_RAD_S2 = 1.4
 STOP_DECELERATION_M_S2 = 10.0  # stopL's default
 DIGITAL_CHANNELS = range(18)
+JOINT_LIMIT_DEG = 360.0  # every joint of a UR arm turns ±360°
+# the first minor version, by major version, whose control script has get_inverse_kin_has_solution
+IK_SOLUTION_CHECK_SINCE = {5: 10, 3: 15}
 
 ROBOT_MODES = {
     -1: "NO_CONTROLLER",
@@ -169,6 +186,40 @@ def _check_channel(channel: int, what: str) -> None:
             f"no digital {what} {channel!r} on a UR controller: 0-7 standard, 8-15 configurable, "
             "16-17 tool (16 = tool 0)"
         )
+
+
+def parse_controller_version(reply: object) -> tuple[int, ...] | None:
+    """The software version in the dashboard's ``PolyscopeVersion`` reply, as numbers; None when there is none.
+
+    ur-rtde's ``polyscopeVersion()`` returns the bare version; the dashboard itself answers with a banner.
+
+    >>> parse_controller_version("5.11.1.108318"), parse_controller_version("URSoftware 3.14.3.1031232 (Jan 28 2021)")
+    ((5, 11, 1, 108318), (3, 14, 3, 1031232))
+    >>> parse_controller_version("could not understand: 'PolyscopeVersion'"), parse_controller_version(None)
+    (None, None)
+    """
+    if not isinstance(reply, str):
+        return None
+    match = re.search(r"(?<![\d.])(\d+)\.(\d+)(?:\.(\d+))?(?:\.(\d+))?(?![\d.])", reply)
+    if match is None:
+        return None
+    return tuple(int(part) for part in match.groups() if part is not None)
+
+
+def controller_checks_reachability(version: Sequence[int] | None) -> bool:
+    """Whether ur-rtde's control script has ``get_inverse_kin_has_solution`` on a controller of this version.
+
+    PolyScope 5.10 and later on e-Series, 3.15 and later on CB3. ur-rtde keeps a version-tagged script line only
+    for the controller's own major version, so no other major version (PolyScope X is 10.x) has it either; nor an
+    unknown version.
+
+    >>> [controller_checks_reachability(v) for v in [(5, 9, 4), (5, 10, 0), (3, 14, 3), (3, 15, 7), (10, 7), None]]
+    [False, True, False, True, False, False]
+    """
+    if not version or len(version) < 2:
+        return False
+    since = IK_SOLUTION_CHECK_SINCE.get(int(version[0]))
+    return since is not None and int(version[1]) >= since
 
 
 def trapezoid_s(distance: float, speed: float, acceleration: float) -> float:
@@ -263,6 +314,8 @@ class URSession:
         self._dashboard: Any = None
         self.retired: list[Any] = []
         self.controller_version: str | None = None
+        self.version_numbers: tuple[int, ...] | None = None
+        self.ik_solution_check = False  # whether the controller's script answers getInverseKinematicsHasSolution
         self.tool: str | None = None
         self.T_flange_tcp = np.eye(4)
 
@@ -321,16 +374,47 @@ class URSession:
                     "refuse programs: check the pendant for a safety stop or local mode)",
                     self.name,
                 )
-            try:
-                self.controller_version = str(self._dashboard.polyscopeVersion())
-            except RuntimeError:
-                self.controller_version = None
+            self._read_version()
             offset = self._ur("control", "getTCPOffset")
             self.T_flange_tcp = pose_from_ur(offset)
         except BaseException:
             self.close()
             raise
         return self._info()
+
+    def _read_version(self) -> None:
+        """Ask the dashboard for the controller's version and decide how targets are checked (module docstring)."""
+        try:
+            reply = self._dashboard.polyscopeVersion()
+        except RuntimeError:
+            reply = None
+        self.version_numbers = parse_controller_version(reply)
+        if self.version_numbers is not None:
+            self.controller_version = ".".join(str(n) for n in self.version_numbers)
+        else:
+            self.controller_version = None if reply is None else str(reply)
+        self.ik_solution_check = controller_checks_reachability(self.version_numbers) and hasattr(
+            self._control, "getInverseKinematicsHasSolution"
+        )
+
+    def reachability_note(self) -> str | None:
+        """Why the controller cannot tell whether a target is reachable, and what is checked instead; None if it can."""
+        if self.ik_solution_check:
+            return None
+        if self.version_numbers is None:
+            why = f"its version is unknown (the dashboard answered PolyscopeVersion with {self.controller_version!r})"
+        elif not controller_checks_reachability(self.version_numbers):
+            why = (
+                f"PolyScope {self.controller_version} has no get_inverse_kin_has_solution (5.10 or later on e-Series, "
+                "3.15 or later on CB3)"
+            )
+        else:
+            why = "this ur-rtde has no getInverseKinematicsHasSolution"
+        return (
+            f"the controller cannot tell whether a target is reachable: {why}; targets are checked against the "
+            f"safety limits instead (the controller's isPoseWithinSafetyLimits, the flange within {self.reach_mm:g} mm "
+            f"of the base, joints within ±{JOINT_LIMIT_DEG:g}°)"
+        )
 
     def _explain_refused_script(self, exc: ConnectionLost) -> None:
         """A control script that does not start because the robot is stopped: say so (``SafetyStop``)."""
@@ -372,7 +456,9 @@ class URSession:
             raise
         done.append("connected and uploaded the control script")
         self._require_safe()
-        return {"done": done, "program_running": True}
+        info = self._info()
+        del info["T_flange_tcp"]
+        return {"done": done, "program_running": True, "controller": info}
 
     def _release_stops(self) -> list[str]:
         """Refuse an emergency stop or an arm that is not running; close the popup; unlock a protective stop."""
@@ -422,7 +508,15 @@ class URSession:
             ) from exc
 
     def _info(self) -> dict:
-        return {"controller_version": self.controller_version, "T_flange_tcp": self.T_flange_tcp.copy()}
+        return {
+            "controller_version": self.controller_version,
+            "T_flange_tcp": self.T_flange_tcp.copy(),
+            "reachability_check": self._reachability_check(),
+            "reachability_note": self.reachability_note(),
+        }
+
+    def _reachability_check(self) -> str:
+        return "inverse kinematics" if self.ik_solution_check else "safety limits"
 
     def close(self) -> None:
         """Disconnect every interface; safe to call twice.
@@ -515,17 +609,41 @@ class URSession:
         self._require_program()
 
     def _require_reachable(self, target: np.ndarray, pose: list[float]) -> None:
-        """The controller's own checks of the target, where this ur-rtde has them."""
-        if hasattr(self._control, "getInverseKinematicsHasSolution"):
+        """The controller's inverse kinematics where its script can tell (module docstring), else the reach; then
+        the controller's safety limits."""
+        if self.ik_solution_check:
             if not self._ur("control", "getInverseKinematicsHasSolution", pose, refused=target):
                 raise MotionRefused(
                     "the controller finds no inverse kinematics solution for the target: out of reach",
                     self.name,
                     target,
                 )
+        else:
+            flange = target @ np.linalg.inv(self.T_flange_tcp)
+            distance = float(np.linalg.norm(flange[:3, 3]))
+            if distance > self.reach_mm:
+                which = f", PolyScope {self.controller_version}," if self.version_numbers else ""
+                raise MotionRefused(
+                    f"the target puts the flange {distance:.0f} mm from the robot's base, beyond the arm's reach of "
+                    f"{self.reach_mm:g} mm (checked by the driver: the controller{which} cannot tell reachability)",
+                    self.name,
+                    target,
+                )
         if hasattr(self._control, "isPoseWithinSafetyLimits"):
             if not self._ur("control", "isPoseWithinSafetyLimits", pose, refused=target):
                 raise MotionRefused("the target is outside the robot's safety limits", self.name, target)
+
+    def _require_joint_limits(self, q: np.ndarray, target: np.ndarray) -> None:
+        """The joints of an inverse kinematics solution within ±360°."""
+        beyond = [(i, math.degrees(v)) for i, v in enumerate(q) if abs(math.degrees(v)) > JOINT_LIMIT_DEG + 1e-6]
+        if beyond:
+            joint, deg = beyond[0]
+            raise MotionRefused(
+                f"the controller's solution for the target turns joint {joint} to {deg:.1f}°, beyond "
+                f"±{JOINT_LIMIT_DEG:g}°",
+                self.name,
+                target,
+            )
 
     def _target(self, T_base_tcp: np.ndarray, speed_mm_s: float) -> np.ndarray:
         T = np.asarray(T_base_tcp, dtype=float)
@@ -573,6 +691,7 @@ class URSession:
         if kind == "joint":
             q0 = np.asarray(self._ur("receive", "getActualQ"), float)
             q1 = np.asarray(self._ur("control", "getInverseKinematics", pose, list(q0), refused=target), float)
+            self._require_joint_limits(q1, target)
             lever = self.reach_mm + float(np.linalg.norm(self.T_flange_tcp[:3, 3]))
             omega, alpha = joint_speed_for_tcp_speed(q0, q1, speed_mm_s, self.acceleration_mm_s2, lever)
             lead = float(np.abs(q1 - q0).max())
@@ -790,12 +909,18 @@ class URSession:
             "fresh": fresh,
             "speed_scaling": self._speed_scaling(),
             "tool": self.tool,
+            "reachability_check": self._reachability_check(),
         }
 
     def ping(self) -> dict:
-        """Proof of life: one fresh sample from the controller; its version (from the dashboard) if known."""
+        """Proof of life: one fresh sample from the controller; its version (from the dashboard) if known, and how
+        targets are checked (``"inverse kinematics"`` or ``"safety limits"``)."""
         self._require_link()
-        return {"controller_version": self.controller_version, "controller_timestamp_s": self._fresh()}
+        return {
+            "controller_version": self.controller_version,
+            "reachability_check": self._reachability_check(),
+            "controller_timestamp_s": self._fresh(),
+        }
 
     def unlock(self) -> dict:
         """The operator's recovery after a protective stop or a stopped script; returns what was done.

@@ -35,9 +35,11 @@ from drivers.errors import ConnectionLost, DriverError, DriverTimeout, MotionRef
 from drivers.ur import URRobot, describe_exit, rebuild_error
 from drivers.ur_worker import (
     URSession,
+    controller_checks_reachability,
     error_reply,
     joint_speed_for_tcp_speed,
     output_channel,
+    parse_controller_version,
     pose_from_ur,
     pose_to_ur,
     serve,
@@ -293,6 +295,121 @@ def test_plan_estimates_a_trapezoidal_duration_and_the_speed_scaling(ur):
     assert plan["duration_s"] == pytest.approx(0.1 / 0.1 + 0.1 / 0.5)  # d/v + v/a
     ur.receive.getSpeedScalingCombined.return_value = 0.5  # the operator's speed slider at 50 %
     assert ur.session.plan("linear", target, 100.0)["duration_s"] == pytest.approx(2.4)
+
+
+# -- the controller's version and the reachability check -------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("reply", "version"),
+    [
+        ("5.11.1.108318", (5, 11, 1, 108318)),  # ur-rtde's polyscopeVersion(): the bare version
+        ("URSoftware 5.9.4.1031232 (Sep 03 2020)", (5, 9, 4, 1031232)),  # the dashboard's own reply
+        ("URSoftware 3.15.7.106331 (Jun 23 2021)", (3, 15, 7, 106331)),
+        ("3.14.3", (3, 14, 3)),
+        ("URSoftware 10.7.0 (Feb 2025)", (10, 7, 0)),
+        ("could not understand: 'PolyscopeVersion'", None),
+        ("", None),
+        (None, None),
+    ],
+)
+def test_the_controller_version_is_read_from_the_dashboard_reply(reply, version):
+    assert parse_controller_version(reply) == version
+
+
+@pytest.mark.parametrize(
+    ("version", "tells"),
+    [
+        ((5, 9, 4), False),
+        ((5, 10, 0), True),
+        ((5, 23, 1), True),
+        ((3, 14, 3), False),  # the README's CB3 range starts at 3.4: most of it cannot
+        ((3, 15, 0), True),
+        ((3, 4, 0), False),
+        ((10, 7, 0), False),  # PolyScope X: ur-rtde keeps version-tagged lines only for 3.x and 5.x
+        (None, False),
+    ],
+)
+def test_which_controllers_tell_reachability(version, tells):
+    assert controller_checks_reachability(version) is tells
+
+
+def _old_controller(clock, reply="3.14.3.1031232"):
+    f = _fakes(clock)
+    if isinstance(reply, Exception):
+        f.dashboard.polyscopeVersion.side_effect = reply
+    else:
+        f.dashboard.polyscopeVersion.return_value = reply
+    f.session = URSession(HOST, name="ur-test", clock=clock.monotonic, sleep=clock.sleep, **f.classes)
+    f.info = f.session.connect()
+    return f
+
+
+def test_a_new_controller_is_asked_for_an_inverse_kinematics_solution(ur):
+    assert ur.session.connect()["reachability_check"] == "inverse kinematics"
+    assert ur.session.reachability_note() is None and ur.session.status()["reachability_check"] == "inverse kinematics"
+    plan = ur.session.plan("joint", _target(), 200.0)  # as the parent does: plan, then the move
+    ur.session.move_joint(_target(), 200.0, plan["joint_speed_rad_s"], plan["joint_acceleration_rad_s2"])
+    assert ur.control.getInverseKinematicsHasSolution.call_count == 2
+    assert ur.session.ping()["reachability_check"] == "inverse kinematics"
+
+
+def test_an_old_controller_is_never_asked_and_the_safety_limits_are_checked(clock):
+    f = _old_controller(clock)
+    assert f.session.controller_version == "3.14.3.1031232"
+    assert f.info["reachability_check"] == "safety limits"
+    assert f.info["reachability_note"] == (
+        "the controller cannot tell whether a target is reachable: PolyScope 3.14.3.1031232 has no "
+        "get_inverse_kin_has_solution (5.10 or later on e-Series, 3.15 or later on CB3); targets are checked against "
+        "the safety limits instead (the controller's isPoseWithinSafetyLimits, the flange within 1300 mm of the base, "
+        "joints within ±360°)"
+    )
+    target = _target()
+    f.session.move_linear(target, 200.0)
+    plan = f.session.plan("joint", target, 200.0)
+    f.session.move_joint(target, 200.0, plan["joint_speed_rad_s"], plan["joint_acceleration_rad_s2"])
+    f.control.getInverseKinematicsHasSolution.assert_not_called()  # its register would be stale
+    assert f.control.isPoseWithinSafetyLimits.call_count == 3 and f.control.moveJ_IK.call_count == 1
+
+
+@pytest.mark.parametrize(("op", "call"), [("move_linear", "moveL"), ("move_joint", "moveJ_IK")])
+def test_an_old_controller_refuses_a_target_beyond_the_reach_before_asking_anything(clock, op, call):
+    f = _old_controller(clock, "URSoftware 5.9.4.1031232 (Sep 03 2020)")
+    far = pose_from_xyzrpy([1200, 600, 300, 180, 0, 0])  # 1375 mm from the base
+    with pytest.raises(
+        MotionRefused, match=r"the flange 1375 mm from the robot's base, beyond the arm's reach of 1300"
+    ) as info:
+        getattr(f.session, op)(far, 200.0)
+    assert info.value.pose == pytest.approx(far)
+    getattr(f.control, call).assert_not_called()
+    f.control.isPoseWithinSafetyLimits.assert_not_called()
+    f.control.getInverseKinematics.assert_not_called()
+
+
+def test_the_reach_is_the_flanges_the_tool_does_not_count(clock):
+    f = _old_controller(clock)
+    f.session.set_tool("lance", make_pose(np.eye(3), [0, 0, 400]))  # a long tool, pointing down at the target
+    target = pose_from_xyzrpy([1000, 0, -150, 180, 0, 0])  # the TCP at 1011 mm, the flange 1000 mm out, 250 up
+    f.session.move_linear(target, 200.0)
+    far = pose_from_xyzrpy([1300, 0, -400, 180, 0, 0])  # the flange 1300 mm out at height 0: just inside
+    f.session.move_linear(far, 200.0)
+    with pytest.raises(MotionRefused, match=r"beyond the arm's reach"):
+        f.session.move_linear(pose_from_xyzrpy([1301, 0, -400, 180, 0, 0]), 200.0)
+
+
+def test_an_unknown_version_counts_as_a_controller_that_cannot_tell(clock):
+    f = _old_controller(clock, RuntimeError("Timeout reading dashboard reply"))
+    assert f.session.controller_version is None and f.info["reachability_check"] == "safety limits"
+    assert "its version is unknown" in f.info["reachability_note"]
+    f.session.move_linear(_target(), 200.0)
+    f.control.getInverseKinematicsHasSolution.assert_not_called()
+    with pytest.raises(MotionRefused, match=r"\(checked by the driver: the controller cannot tell reachability\)"):
+        f.session.move_linear(pose_from_xyzrpy([1500, 0, 300, 180, 0, 0]), 200.0)
+
+
+def test_a_joint_solution_beyond_360_degrees_is_refused(ur):
+    ur.control.getInverseKinematics.side_effect = lambda pose, qnear: [7.0, -1.5, 1.5, -1.5, -1.5, 0.0]
+    with pytest.raises(MotionRefused, match=r"turns joint 0 to 401.1°, beyond ±360°"):
+        ur.session.move_joint(_target(), 200.0)
+    ur.control.moveJ_IK.assert_not_called()
 
 
 # -- every False, and what comes before a move ---------------------------------------------------------------------
@@ -632,7 +749,7 @@ def test_ur_rtde_exceptions_are_translated(clock, op, where, vendor, error):
 
 def test_every_exception_ur_rtde_raises_is_mapped():
     # pybind11 turns std::runtime_error, std::logic_error and boost::system::system_error into RuntimeError,
-    # std::invalid_argument and std::range_error into ValueError (../shared/notes/ur_rtde.md, 2.7)
+    # std::invalid_argument and std::range_error into ValueError (docs/protocols/ur_rtde.md, section 6)
     assert {type(v[2]) for v in VENDOR} == {RuntimeError, ValueError}
 
 
