@@ -774,6 +774,352 @@ def calibrate_hand_eye(
     return solve_hand_eye(T_base_tcp, T_cam_board, board, methods)
 
 
+# -- the solve's report: conditioning, residuals per view and method, refusals ---------------------
+@dataclass(frozen=True)
+class MotionConditioning:
+    """How well the tool poses of a hand-eye calibration condition the solve.
+
+    Attributes
+    ----------
+    rotation_spread_deg:
+        The largest rotation of the tool between two views, degrees.
+    axis_angle_deg:
+        The largest angle between the axes of two motions (pairs of views turned by :data:`MIN_MOTION_DEG` or
+        more), degrees, sign-free (0-90): what :func:`check_motions` checks. Turns about one axis only (0) leave
+        the camera's position along that axis undetermined.
+    motions:
+        Pairs of views turned by :data:`MIN_MOTION_DEG` or more.
+    """
+
+    rotation_spread_deg: float
+    axis_angle_deg: float
+    motions: int
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "rotation_spread_deg": round(self.rotation_spread_deg, 4),
+            "axis_angle_deg": round(self.axis_angle_deg, 4),
+            "motions": self.motions,
+        }
+
+
+def motion_conditioning(T_base_tcp: Sequence[np.ndarray]) -> MotionConditioning:
+    """The conditioning of tool poses (see :class:`MotionConditioning`); never raises for two poses or more."""
+    R = np.stack([np.asarray(T, dtype=np.float64)[:3, :3] for T in T_base_tcp])
+    if len(R) < 2:
+        return MotionConditioning(0.0, 0.0, 0)
+    i, j = np.triu_indices(len(R), k=1)
+    rotvecs = Rotation.from_matrix(np.transpose(R[i], (0, 2, 1)) @ R[j]).as_rotvec().reshape(-1, 3)
+    angles = np.linalg.norm(rotvecs, axis=1)
+    moving = angles >= np.radians(MIN_MOTION_DEG)
+    axes = rotvecs[moving] / angles[moving, None]
+    spread = 0.0
+    if len(axes) > 1:
+        sines = np.linalg.norm(np.cross(axes[:, None, :], axes[None, :, :]), axis=2)
+        spread = float(np.degrees(np.arcsin(min(float(sines.max()), 1.0))))
+    return MotionConditioning(float(np.degrees(angles.max())), spread, int(moving.sum()))
+
+
+def reprojection_px(
+    T_tcp_cam: np.ndarray,
+    T_base_board: np.ndarray,
+    T_base_tcp: Sequence[np.ndarray],
+    corners_px: Sequence[np.ndarray],
+    board: BoardSpec,
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per view, the RMS distance (px) between the detected corners and the board's corners at ``T_base_board``
+    seen through the camera at ``T_base_tcp_i @ T_tcp_cam``: (N,)."""
+    corners_base = transform_points(np.asarray(T_base_board, dtype=np.float64), board.corners_board())
+    out = []
+    for T, uv in zip(T_base_tcp, corners_px, strict=True):
+        seen = transform_points(invert(np.asarray(T, dtype=np.float64) @ T_tcp_cam), corners_base)
+        proj, _ = cv2.projectPoints(seen, np.zeros(3), np.zeros(3), np.asarray(K, dtype=np.float64), _dist(dist))
+        err = proj.reshape(-1, 2) - np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        out.append(float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
+    return np.array(out)
+
+
+def view_residuals(
+    T_tcp_cam: np.ndarray,
+    T_base_board: np.ndarray,
+    T_base_tcp: Sequence[np.ndarray],
+    T_cam_board: Sequence[np.ndarray],
+    board: BoardSpec,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per view, how far the board that view sees (``T_base_tcp_i @ T_tcp_cam @ T_cam_board_i``) lies from
+    ``T_base_board``: the RMS corner distance (mm) and the rotation (degrees), each (N,)."""
+    corners = board.corners_board()
+    ref = transform_points(np.asarray(T_base_board, dtype=np.float64), corners)
+    mm, deg = [], []
+    for Tb, Tc in zip(T_base_tcp, T_cam_board, strict=True):
+        seen = np.asarray(Tb, dtype=np.float64) @ T_tcp_cam @ np.asarray(Tc, dtype=np.float64)
+        mm.append(float(np.sqrt(np.mean(np.sum((transform_points(seen, corners) - ref) ** 2, axis=1)))))
+        deg.append(pose_difference(T_base_board, seen)[1])
+    return np.array(mm), np.array(deg)
+
+
+@dataclass
+class MethodReport:
+    """One hand-eye method's answer and residuals over the views of a calibration.
+
+    Attributes
+    ----------
+    method, ok, error:
+        As :class:`MethodResidual`.
+    T_tcp_cam, T_base_board:
+        Its mounting and the board it puts in the base frame (the mean over the views), or None.
+    fit_mm, fit_deg, holdout_mm, holdout_deg:
+        :class:`MethodResidual`'s ``fit_rms_mm``, ``fit_rot_deg``, ``holdout_rms_mm``, ``holdout_rot_deg``.
+    reprojection_px:
+        RMS over every corner of every view of the distance between where it was found and where its board and
+        mounting put it (px).
+    view_mm, view_deg, view_px:
+        Per view: :func:`view_residuals` and :func:`reprojection_px` with its board and mounting.
+    """
+
+    method: str
+    ok: bool
+    error: str | None = None
+    T_tcp_cam: np.ndarray | None = None
+    T_base_board: np.ndarray | None = None
+    fit_mm: float = math.nan
+    fit_deg: float = math.nan
+    holdout_mm: float = math.nan
+    holdout_deg: float = math.nan
+    reprojection_px: float = math.nan
+    view_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    view_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    view_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def score_mm(self) -> float:
+        """Hold-out RMS when there is one, else the fit's (as :attr:`MethodResidual.score_mm`)."""
+        return self.holdout_mm if math.isfinite(self.holdout_mm) else self.fit_mm
+
+    @property
+    def score_deg(self) -> float:
+        return self.holdout_deg if math.isfinite(self.holdout_deg) else self.fit_deg
+
+    def summary(self) -> dict[str, Any]:
+        """Plain JSON values (NaN as None; mm, degrees, px rounded to 4 decimals), without the per-view lists."""
+
+        def num(v: float) -> float | None:
+            return round(float(v), 4) if math.isfinite(v) else None
+
+        out: dict[str, Any] = {
+            "ok": self.ok,
+            "fit_mm": num(self.fit_mm),
+            "fit_deg": num(self.fit_deg),
+            "holdout_mm": num(self.holdout_mm),
+            "holdout_deg": num(self.holdout_deg),
+            "px": num(self.reprojection_px),
+        }
+        if self.T_tcp_cam is not None:
+            out["T_tcp_cam"] = [round(float(v), 4) for v in pose_to_xyzrpy(self.T_tcp_cam)]
+        if self.error is not None:
+            out["error"] = self.error
+        return out
+
+
+@dataclass
+class HandEyeReport:
+    """A hand-eye calibration with every method's residuals per view (:func:`hand_eye_report`)."""
+
+    calibration: HandEyeCalibration
+    methods: dict[str, MethodReport]
+    conditioning: MotionConditioning
+
+    @property
+    def best(self) -> MethodReport:
+        """The chosen method's report."""
+        return self.methods[self.calibration.method]
+
+    def summary(self) -> dict[str, Any]:
+        """Plain JSON: the chosen method, the conditioning and every method's residuals."""
+        return {
+            "method": self.calibration.method,
+            "n_views": self.calibration.n_views,
+            "conditioning": self.conditioning.summary(),
+            "methods": {name: r.summary() for name, r in self.methods.items()},
+        }
+
+
+def hand_eye_report(
+    calibration: HandEyeCalibration,
+    T_base_tcp: Sequence[np.ndarray],
+    T_cam_board: Sequence[np.ndarray],
+    corners_px: Sequence[np.ndarray],
+    board: BoardSpec,
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+) -> HandEyeReport:
+    """Every method of ``calibration`` (from :func:`solve_hand_eye` on these views) with its residuals per view:
+    its board (the mean of what its mounting makes of each view), the distance of each view's board from it (mm,
+    degrees) and the reprojection of that board into each view (px); and the conditioning of the tool poses."""
+    tcp = [np.asarray(T, dtype=np.float64) for T in T_base_tcp]
+    cam = [np.asarray(T, dtype=np.float64) for T in T_cam_board]
+    methods: dict[str, MethodReport] = {}
+    for name, r in calibration.residuals.items():
+        rep = MethodReport(method=name, ok=r.ok, error=r.error, T_tcp_cam=r.T_tcp_cam)
+        if r.ok and r.T_tcp_cam is not None:
+            X = r.T_tcp_cam
+            B = _mean_pose(_board_poses(X, tcp, cam))
+            px = reprojection_px(X, B, tcp, corners_px, board, K, dist)
+            mm, deg = view_residuals(X, B, tcp, cam, board)
+            rep.T_base_board = B
+            rep.fit_mm, rep.fit_deg = r.fit_rms_mm, r.fit_rot_deg
+            rep.holdout_mm, rep.holdout_deg = r.holdout_rms_mm, r.holdout_rot_deg
+            rep.reprojection_px = float(np.sqrt(np.mean(px**2)))
+            rep.view_mm, rep.view_deg, rep.view_px = mm, deg, px
+        methods[name] = rep
+    return HandEyeReport(calibration, methods, motion_conditioning(tcp))
+
+
+@dataclass(frozen=True)
+class SolveLimits:
+    """What a hand-eye solve must meet to be kept (:func:`refusals`): the chosen method's hold-out residual
+    (its fit's with 3 views) in mm and degrees and its reprojection RMS in px at most these; the tool's largest
+    rotation between two views and the largest angle between the axes of two motions at least these."""
+
+    max_mm: float = 1.0
+    max_deg: float = 0.5
+    max_px: float = 2.0
+    min_rotation_spread_deg: float = 20.0
+    min_axis_angle_deg: float = 30.0
+
+
+def refusals(report: HandEyeReport, limits: SolveLimits = SolveLimits()) -> list[str]:
+    """Why the solve of ``report`` should not be kept (empty: it may be), each a sentence naming the number and
+    the limit."""
+    best, c = report.best, report.conditioning
+    kind = "hold-out" if math.isfinite(best.holdout_mm) else "fit"
+    out = []
+    if not best.score_mm <= limits.max_mm:
+        out.append(f"the {kind} residual of {best.method} is {best.score_mm:.3f} mm (limit {limits.max_mm:g} mm)")
+    if not best.score_deg <= limits.max_deg:
+        out.append(
+            f"the {kind} rotation residual of {best.method} is {best.score_deg:.3f} deg (limit {limits.max_deg:g})"
+        )
+    if not best.reprojection_px <= limits.max_px:
+        out.append(f"the reprojection error is {best.reprojection_px:.2f} px (limit {limits.max_px:g} px)")
+    if c.rotation_spread_deg < limits.min_rotation_spread_deg:
+        out.append(
+            f"the tool turns at most {c.rotation_spread_deg:.1f} deg between views "
+            f"(need {limits.min_rotation_spread_deg:g}): the motions do not condition the solve"
+        )
+    if c.axis_angle_deg < limits.min_axis_angle_deg:
+        out.append(
+            f"the axes the tool turns about are at most {c.axis_angle_deg:.1f} deg apart "
+            f"(need {limits.min_axis_angle_deg:g}): tilt it in different directions as well as turning it"
+        )
+    return out
+
+
+# -- pictures for people to check a calibration ----------------------------------------------------
+_OK_RGB = (40, 200, 60)
+_BAD_RGB = (230, 50, 40)
+_AXES_RGB = ((230, 50, 40), (40, 200, 60), (60, 120, 255))
+
+
+def _project(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+    uv, _ = cv2.projectPoints(np.asarray(points_cam, np.float64), np.zeros(3), np.zeros(3), K, _dist(dist))
+    return uv.reshape(-1, 2)
+
+
+def _label(img: np.ndarray, text: str, org: tuple[int, int], scale: float, rgb: tuple[int, int, int]) -> None:
+    thick = max(1, round(scale * 2))
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, rgb, thick, cv2.LINE_AA)
+
+
+def draw_calibration_view(
+    color_rgb: np.ndarray,
+    board: BoardSpec,
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+    corners_px: np.ndarray | None = None,
+    T_cam_board: np.ndarray | None = None,
+    label: str = "",
+) -> np.ndarray:
+    """A copy of a view's colour image (uint8 RGB) with the corners found (green circles), the board where the
+    calibration puts it (``T_cam_board``: its corners as red crosses joined row by row, and its axes, three
+    squares long: x red, y green, z blue) and ``label``."""
+    img = np.ascontiguousarray(np.asarray(color_rgb, dtype=np.uint8).copy())
+    h = img.shape[0]
+    scale = max(0.4, h / 1440)
+    r = max(2, round(h / 240))
+    if corners_px is not None:
+        for u, v in np.asarray(corners_px, dtype=np.float64).reshape(-1, 2):
+            cv2.circle(img, (round(u * 16), round(v * 16)), r * 16, _OK_RGB, 1, cv2.LINE_AA, shift=4)
+    if T_cam_board is not None:
+        T = np.asarray(T_cam_board, dtype=np.float64)
+        cols, _ = board.pattern
+        uv = _project(transform_points(T, board.corners_board()), K, dist)
+        rows = uv.reshape(-1, cols, 2)
+        cv2.polylines(img, [np.round(row * 16).astype(np.int32) for row in rows], False, _BAD_RGB, 1, cv2.LINE_AA, 4)
+        for u, v in uv:
+            p, q = round(u * 16), round(v * 16)
+            cv2.line(img, (p - r * 16, q), (p + r * 16, q), _BAD_RGB, 1, cv2.LINE_AA, 4)
+            cv2.line(img, (p, q - r * 16), (p, q + r * 16), _BAD_RGB, 1, cv2.LINE_AA, 4)
+        s = 3.0 * board.square_mm
+        ends = _project(transform_points(T, np.array([[0, 0, 0], [s, 0, 0], [0, s, 0], [0, 0, s]], float)), K, dist)
+        o = tuple(int(v) for v in np.round(ends[0]))
+        for k in range(3):
+            cv2.arrowedLine(img, o, tuple(int(v) for v in np.round(ends[k + 1])), _AXES_RGB[k], 2 * max(1, r // 2))
+    if label:
+        _label(img, label, (12, round(40 * scale) + 8), scale, (255, 255, 255))
+    return img
+
+
+def draw_residual_table(report: HandEyeReport, view_names: Sequence[str]) -> np.ndarray:
+    """One picture of the residuals per view and method: a table, a row per method and a column per view, each
+    cell the view's distance from the method's board (mm) over its reprojection error (px), coloured from green
+    (0) to red (the method's largest); the chosen method's row marked. Returns uint8 RGB."""
+    names = list(report.methods)
+    n = len(view_names)
+    cell_w, cell_h, head_w, head_h = 86, 44, 150, 52
+    img = np.full((head_h + cell_h * (len(names) + 1), head_w + cell_w * max(n, 1) + 110, 3), 255, np.uint8)
+    font, small = cv2.FONT_HERSHEY_SIMPLEX, 0.42
+
+    def text(s: str, x: int, y: int, scale: float = small, rgb=(0, 0, 0)) -> None:
+        cv2.putText(img, s, (x, y), font, scale, rgb, 1, cv2.LINE_AA)
+
+    text("residual per view: mm (board) / px (reprojection)", 8, 20, 0.5)
+    for j, v in enumerate(view_names):
+        text(str(v)[:10], head_w + j * cell_w + 6, head_h - 8)
+    text("RMS px", head_w + n * cell_w + 10, head_h - 8)
+    for i, name in enumerate(names):
+        rep = report.methods[name]
+        y0 = head_h + i * cell_h
+        chosen = name == report.calibration.method
+        text(("> " if chosen else "  ") + name, 6, y0 + cell_h // 2 + 5, 0.5, (0, 0, 0) if rep.ok else (150, 150, 150))
+        if not rep.ok or len(rep.view_mm) != n:
+            text("failed" if not rep.ok else "-", head_w + 6, y0 + cell_h // 2 + 5, small, (150, 150, 150))
+            continue
+        top = max(float(rep.view_mm.max()), 1e-9)
+        for j in range(n):
+            t = float(np.clip(rep.view_mm[j] / top, 0.0, 1.0))
+            rgb = tuple(int(round(a + (b - a) * t)) for a, b in zip((200, 240, 200), (245, 170, 160), strict=True))
+            x0 = head_w + j * cell_w
+            cv2.rectangle(img, (x0 + 1, y0 + 1), (x0 + cell_w - 1, y0 + cell_h - 1), rgb, -1)
+            text(f"{rep.view_mm[j]:.3f}", x0 + 6, y0 + 18)
+            text(f"{rep.view_px[j]:.2f}px", x0 + 6, y0 + 36)
+        text(f"{rep.reprojection_px:.3f}", head_w + n * cell_w + 10, y0 + cell_h // 2 + 5)
+        if chosen:
+            cv2.rectangle(img, (2, y0 + 1), (img.shape[1] - 3, y0 + cell_h - 1), (40, 40, 40), 1)
+    c = report.conditioning
+    text(
+        f"conditioning: largest turn between views {c.rotation_spread_deg:.1f} deg, "
+        f"largest angle between motion axes {c.axis_angle_deg:.1f} deg",
+        8,
+        img.shape[0] - 14,
+        0.45,
+    )
+    return img
+
+
 # -- the calibration file --------------------------------------------------------------------------
 _XYZRPY = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -823,11 +1169,13 @@ def save_calibration(
     camera_serial: str,
     tool: str,
     date: datetime | str,
+    extra: dict[str, Any] | None = None,
 ) -> Path:
     """Write a calibration file (format in the module docstring); returns its path.
 
     The date is the caller's (this package does not read the clock). The file is written to a temporary
-    name and moved into place, so a reader never sees half a file.
+    name and moved into place, so a reader never sees half a file. ``extra``: more keys to write (plain JSON,
+    finite; readers ignore them), e.g. the board pose and the solve's report; it cannot replace the format's own.
     """
     if not camera_serial or not tool:
         raise CalibrationError("a calibration file needs the camera serial and the tool it was made for")
@@ -843,6 +1191,10 @@ def save_calibration(
         "T_tcp_cam_xyzrpy": dict(zip(_XYZRPY, (float(v) for v in pose_to_xyzrpy(T)), strict=True)),
         "residuals": calibration.residual_summary(),
     }
+    clash = sorted(set(extra or {}) & set(data))
+    if clash:
+        raise CalibrationError(f"extra keys {clash} would replace the calibration file's own")
+    data.update(extra or {})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -28,6 +28,7 @@ class with its module (``tests/vision/test_errors.py`` checks this drawing again
     ├── RoutingError                    (cell.machine)         a routine's outcome fires no transition (to Fault)
     ├── RunError                        (cell.runs)            a run cannot be started or resumed
     ├── RunFolderBusy                   (cell.runs)            another process owns the run folder
+    ├── CalibrationRefused              (cell.calibrate)       cell calibrate ran, and its result is not kept
     └── UsageError                      (cell.cli)             the command line itself is wrong
 
 Layers below ``cell`` raise these; ``cell.cli`` turns any of them into exit status 2 (bad input) and a

@@ -16,7 +16,7 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from cell.cli import camera, inspect, recipes, robot, runs, sim
+from cell.cli import calibrate, camera, inspect, recipes, robot, runs, sim
 from cell.cli._common import Parser, UsageError
 from vision.errors import CellError
 
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     camera.register(sub)
     recipes.register(sub)
     inspect.register(sub)
+    calibrate.register(sub)
     recipes.register_machine(sub)
     return p
 

@@ -20,6 +20,7 @@ from collections import defaultdict
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from drivers.world.bed import PrintBed
 from drivers.world.faults import FaultPlan
@@ -210,4 +211,81 @@ def textile_part(task: FibreInspectTask) -> TextilePart:
     )
     return TextilePart(
         s.shape, pose_from_xyzrpy(s.pose), tuple(s.size_mm), spec, radius_mm=s.radius_mm, height_mm=s.height_mm
+    )
+
+
+def offset_pose(rng: np.random.Generator, mm: float, deg: float) -> np.ndarray:
+    """A pose ``mm`` from the identity along a random direction, turned ``deg`` about a random axis (both drawn
+    from ``rng``): an error of exactly that size."""
+    t = rng.normal(0.0, 1.0, 3)
+    t *= mm / max(float(np.linalg.norm(t)), 1e-12)
+    r = rng.normal(0.0, 1.0, 3)
+    r *= np.radians(deg) / max(float(np.linalg.norm(r)), 1e-12)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(r).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def build_calibration_sim(
+    profile: CellProfile,
+    seed: int,
+    mounting_mm: float = 20.0,
+    mounting_deg: float = 5.0,
+    board_mm: float = 50.0,
+    board_deg: float = 10.0,
+    tool: str | None = None,
+    T_tcp_cam: np.ndarray | None = None,
+) -> SimWorld:
+    """The simulated world of a cell's camera calibration, from its profile alone (no recipe): the profile's
+    tools, ``tool`` on the flange (default the camera's), the flange at the home pose, and the chessboard on a
+    bare table.
+
+    What the profile only roughly knows is off, by exactly the sizes given, in seeded directions: the camera is
+    mounted ``mounting_mm`` and ``mounting_deg`` (about a random axis) off its nominal mounting (``T_tcp_cam``
+    for the camera's tool: the profile's ``camera.T_tcp_cam`` unless given), and the board lies ``board_mm`` from
+    the profile's ``chessboard.pose`` (its centre, in its own plane), turned ``board_deg`` about its normal through
+    its centre (it still lies on the table). The truth is the world's ``T_flange_cam`` and
+    ``scene.chessboard.T_base_board``.
+
+    Raises
+    ------
+    ValueError
+        A fixed camera, a tool the profile does not have, or no nominal mounting.
+    """
+    cam = profile.camera
+    if cam.mounting == "fixed" or cam.tool is None:
+        raise ValueError("a fixed camera is not calibrated on the robot: the calibration sim needs an eye-in-hand one")
+    names = [t.name for t in profile.tools]
+    tool = tool or cam.tool
+    if tool not in names:
+        raise ValueError(f"tool {tool!r} is not a tool of the cell {names}")
+    if T_tcp_cam is None:
+        if cam.T_tcp_cam is None:
+            raise ValueError("the calibration sim needs the nominal mounting: camera.T_tcp_cam in the cell profile")
+        T_tcp_cam = pose_from_xyzrpy(cam.T_tcp_cam)
+    tools = {
+        t.name: SimTool(t.name, pose_from_xyzrpy(t.tcp), [tuple(c) for c in t.cups_mm], t.vacuum_output, t.vacuum_input)
+        for t in profile.tools
+    }
+    rng = np.random.default_rng([seed, 16])
+    mounting = offset_pose(rng, mounting_mm, mounting_deg)
+    T_flange_cam = tools[cam.tool].T_flange_tcp @ np.asarray(T_tcp_cam, float) @ mounting
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    turn = board_deg if rng.uniform() < 0.5 else -board_deg
+    shift = pose_from_xyzrpy([board_mm * np.cos(a), board_mm * np.sin(a), 0.0, 0.0, 0.0, turn])
+    cols, rows = profile.chessboard.pattern
+    s = profile.chessboard.square_mm
+    centre = pose_from_xyzrpy([(cols - 1) * s / 2.0, (rows - 1) * s / 2.0, 0.0, 0.0, 0.0, 0.0])
+    T_board = pose_from_xyzrpy(profile.chessboard.pose) @ centre @ shift @ invert(centre)  # turned about its centre
+    board = Chessboard(tuple(profile.chessboard.pattern), profile.chessboard.square_mm, T_board)
+    T_plate, half = board.plate_box()
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    table_z = float(transform_points(T_plate, signs * half)[:, 2].min())
+    return SimWorld(
+        scene=Scene(boxes=[], chessboard=board, table_z=table_z),
+        tools=tools,
+        T_flange_cam=T_flange_cam,
+        T_base_flange=pose_from_xyzrpy(profile.poses.home) @ invert(tools[tool].T_flange_tcp),
+        active_tool=tool,
     )
