@@ -74,6 +74,8 @@ def check_run_info(run_dir: Path, info: object) -> None:
 
     if not isinstance(info, dict):
         raise RunError(f"{run_dir}: damaged run files (run.json or checkpoint.json is not a run's record)")
+    if info.get("command") == "calibrate":
+        raise RunError(f"{run_dir}: a calibration's run folder: continue it with 'cell calibrate --resume {run_dir}'")
     if not isinstance(info.get("recipe"), str) or not info["recipe"]:
         raise bad("it names no recipe")
     for key, kinds in _RUN_INFO_TYPES.items():

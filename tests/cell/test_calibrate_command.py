@@ -304,6 +304,8 @@ def test_a_robot_that_drops_the_connection_ends_with_the_views_kept_and_resume_c
     assert outcome.status == 1 and "ConnectionLost" in outcome.message
     run = Path(outcome.summary["run_dir"])
     assert json.loads((run / "checkpoint.json").read_text())["state"] == "fault"
+    assert main(["resume", str(run)]) == 2  # a recipe's resume points to the command that continues it
+    assert f"continue it with 'cell calibrate --resume {run}'" in capsys.readouterr().err
     assert main(["calibrate", "--resume", str(run), "--json"]) == 0
     s = _json(capsys)
     assert s["views"] == 5 and s["sim_truth"]["error_mm"] < 0.5
