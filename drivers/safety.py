@@ -21,6 +21,17 @@ from drivers.protocols import Robot
 from vision.poses import is_rigid, pose_difference
 
 
+def workspace_problem(p, lo, hi) -> str | None:
+    """Where the point ``p`` (mm) leaves the box ``lo``..``hi`` (``"x = 705.0 mm is below the minimum 800"``, the
+    first axis out), or None inside it. The one test of the workspace: the guard's before every move, and the
+    preflight's (:mod:`states.preflight`) before a run starts."""
+    for axis, v, a, b in zip("xyz", p, lo, hi, strict=True):
+        if v < a - 1e-6 or v > b + 1e-6:
+            side = f"below the minimum {a:g}" if v < a else f"above the maximum {b:g}"
+            return f"{axis} = {v:.1f} mm is {side}"
+    return None
+
+
 class GuardedRobot(Lifecycle):
     """A robot whose every move is checked against the cell's limits first.
 
@@ -88,14 +99,9 @@ class GuardedRobot(Lifecycle):
                 f"speed {speed_mm_s:g} mm/s is above the cell's limit of {self.max_speed_mm_s:g} mm/s", self.name, T
             )
         p = T[:3, 3]
-        for axis, v, lo, hi in zip("xyz", p, self.lo, self.hi, strict=True):
-            if v < lo - 1e-6 or v > hi + 1e-6:
-                side = f"below the minimum {lo:g}" if v < lo else f"above the maximum {hi:g}"
-                raise MotionRefused(
-                    f"TCP target {np.round(p, 1).tolist()} leaves the workspace: {axis} = {v:.1f} mm is {side}",
-                    self.name,
-                    T,
-                )
+        outside = workspace_problem(p, self.lo, self.hi)
+        if outside is not None:
+            raise MotionRefused(f"TCP target {np.round(p, 1).tolist()} leaves the workspace: {outside}", self.name, T)
         if self.active_tool is None:
             raise MotionRefused("no tool declared on this connection: set_tool first (TCP unknown)", self.name, T)
         if tool is not None and tool != self.active_tool:

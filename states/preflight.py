@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drivers.safety import workspace_problem
 from recipes.errors import Problem, RecipeError
 from recipes.loader import (
     LoadedRecipe,
@@ -382,18 +383,15 @@ def _tape_moves(loaded: LoadedRecipe, i: int, task) -> Iterator[Move]:
 def _check_move(report: _Report, profile: CellProfile, move: Move) -> None:
     """The pose against the workspace and the arm's reach."""
     p = move.T_base_tcp[:3, 3]
-    lo, hi = profile.workspace.min, profile.workspace.max
-    for axis, v, a, b in zip("xyz", p, lo, hi, strict=True):
-        if v < a - 1e-6 or v > b + 1e-6:
-            side = f"below the minimum {a:g}" if v < a else f"above the maximum {b:g}"
-            report.add(
-                move.source,
-                move.loc,
-                f"{move.what}: the TCP of tool {move.tool!r} at {_xyz(p)} leaves the workspace "
-                f"({axis} = {v:.1f} mm is {side})",
-                kind="workspace",
-            )
-            return
+    outside = workspace_problem(p, profile.workspace.min, profile.workspace.max)
+    if outside is not None:
+        report.add(
+            move.source,
+            move.loc,
+            f"{move.what}: the TCP of tool {move.tool!r} at {_xyz(p)} leaves the workspace ({outside})",
+            kind="workspace",
+        )
+        return
     reach = profile.robot.reach_mm
     if reach is not None:
         flange = (move.T_base_tcp @ invert(pose_from_xyzrpy(profile.tool(move.tool).tcp)))[:3, 3]
