@@ -184,10 +184,15 @@ def _down(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return pose_from_xyzrpy([x, y, z, 180.0, 0.0, yaw])
 
 
-def _camera_tcps(flange_cam: np.ndarray, T_flange_tcp: np.ndarray, T_base_cam: np.ndarray) -> list[np.ndarray]:
-    """The TCP pose that puts the camera at ``T_base_cam``, and the one for the camera turned by 180 degrees
-    about its axis (the states take whichever turns the wrist less)."""
+def _camera_tcps(
+    flange_cam: np.ndarray, T_flange_tcp: np.ndarray, T_base_cam: np.ndarray, either_way: bool = False
+) -> list[np.ndarray]:
+    """The TCP pose that puts the camera at ``T_base_cam``; ``either_way``: and the one for the camera turned by
+    180 degrees about its axis (for the views :meth:`states.context.RunContext.camera_over` takes, whichever
+    turns the wrist less; a camera pose the recipe or profile gives is taken as given)."""
     T_cam_tcp = invert(invert(T_flange_tcp) @ flange_cam)
+    if not either_way:
+        return [T_base_cam @ T_cam_tcp]
     flip = pose_from_xyzrpy([0, 0, 0, 0, 0, 180.0])
     return [T_base_cam @ T_cam_tcp, T_base_cam @ flip @ T_cam_tcp]
 
@@ -263,7 +268,7 @@ def _pick_moves(loaded: LoadedRecipe, i: int, task: PickPlaceTask, flange_cam, T
                     yield Move("recipe", ("tasks", i, "zone"), f"the lift of {where}", above, task.tool)
                     if flange_cam is not None:
                         cam = pose_from_xyzrpy([x, y, top + view_height_mm(m), 180.0, 0.0, yaw])
-                        for T in _camera_tcps(flange_cam, T_flange_tcp, cam):
+                        for T in _camera_tcps(flange_cam, T_flange_tcp, cam, either_way=True):
                             yield Move("recipe", ("tasks", i, "zone"), f"the close-up view of {where}", T, task.tool)
 
 
@@ -329,7 +334,7 @@ def _place_moves(loaded: LoadedRecipe, i: int, task: PickPlaceTask, flange_cam, 
         yield Move("recipe", loc, f"above {what}", above, task.tool)
         if flange_cam is not None:
             cam = pose_from_xyzrpy([x, y, z + view_height_mm(m), 180.0, 0.0, yaw])
-            for T in _camera_tcps(flange_cam, T_flange_tcp, cam):
+            for T in _camera_tcps(flange_cam, T_flange_tcp, cam, either_way=True):
                 yield Move("recipe", loc, f"inspecting {what}", T, task.tool)
 
 
