@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
+import tty
 from collections.abc import Callable, Sequence
 from typing import Protocol, TypeVar
 
@@ -40,6 +42,20 @@ class Stoppable(Protocol):
 
 
 S = TypeVar("S", bound=Stoppable)
+
+
+def open_raw_pty() -> tuple[int, str]:
+    """A pseudo-terminal for an emulated serial device: (its master, non-blocking; the slave's device path, in
+    raw mode, for the host to open). The slave is closed here, so ``poll()`` on the master tells when the host
+    opens and closes it."""
+    master, slave = os.openpty()
+    try:
+        tty.setraw(slave)
+        device = os.ttyname(slave)
+    finally:
+        os.close(slave)
+    os.set_blocking(master, False)
+    return master, device
 
 
 def serve(

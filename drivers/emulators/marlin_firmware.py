@@ -106,12 +106,11 @@ import sys
 import termios
 import threading
 import time
-import tty
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
-from drivers.emulators.harness import serve
+from drivers.emulators.harness import open_raw_pty, serve
 
 __all__ = [
     "BUSY_LINE",
@@ -511,13 +510,7 @@ class MarlinEmulator:
         if self._started:
             raise RuntimeError("MarlinEmulator.start() called twice")
         self._started = True
-        master, slave = os.openpty()
-        try:
-            tty.setraw(slave)
-            self.device = os.ttyname(slave)
-        finally:
-            os.close(slave)  # so that poll() on the master tells the host's open and close
-        os.set_blocking(master, False)
+        master, self.device = open_raw_pty()
         self._master = master
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)

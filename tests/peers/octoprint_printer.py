@@ -32,7 +32,6 @@ import random
 import select
 import threading
 import time
-import tty
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -43,6 +42,7 @@ from octoprint.plugins.virtual_printer.virtual import VirtualPrinter
 from octoprint.settings import Settings
 from serial import SerialTimeoutException
 
+from drivers.emulators.harness import open_raw_pty
 from drivers.emulators.marlin_firmware import garble, host_baud
 
 BOOT_GAP_S = 0.05  # after the host's open, before the banner (pyserial's open flushes what came before)
@@ -102,13 +102,7 @@ class VirtualPrinterPty:
     # -- lifecycle -----------------------------------------------------------------------------------------------------
     def start(self) -> VirtualPrinterPty:
         _plugin_manager()
-        master, slave = os.openpty()
-        try:
-            tty.setraw(slave)
-            self.device = os.ttyname(slave)
-        finally:
-            os.close(slave)  # so that poll() on the master tells the host's open and close
-        os.set_blocking(master, False)
+        master, self.device = open_raw_pty()
         self._master = master
         self._spawn(self._bridge, "bridge")
         return self
