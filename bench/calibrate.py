@@ -97,7 +97,7 @@ def run_in_the_calibrated_world(recipe: Path, seed: int, truth: dict, runs: Path
 
     loaded = load_checked(recipe)
     world = build_sim(loaded, seed, FaultPlan())
-    cam_tool = loaded.profile.camera.tool
+    cam_tool = loaded.profile.cameras[0].tool
     world.T_flange_cam = pose_from_xyzrpy(loaded.profile.tool(cam_tool).tcp) @ pose_from_xyzrpy(truth["T_tcp_cam"])
     world.scene.chessboard.T_base_board = pose_from_xyzrpy(truth["board_pose"])
     with stop_signals() as stops:

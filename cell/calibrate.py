@@ -69,6 +69,7 @@ from cell.devices import Devices, RobotURL, build_devices, close_devices, parse_
 from cell.runs import RunError, RunLock, RunStore, write_json_atomic
 from cell.stopping import StopRequested, StopSignals, stop_signals
 from drivers.errors import DriverError, MotionRefused
+from drivers.protocols import Camera
 from drivers.sim.camera import SimInspectionCamera
 from drivers.world.build import build_calibration_sim
 from drivers.world.render import sim_intrinsics
@@ -145,6 +146,8 @@ class Options:
     seed: int = 0
     robot: str | None = None
     camera: str | None = None
+    #: which of the cell's cameras (a cell of several eye-in-hand cameras names it; None: its only one)
+    which: str | None = None
     tool: str | None = None
     poses: int = DEFAULT_VIEWS
     poses_file: Path | None = None
@@ -164,6 +167,7 @@ class Options:
             "sim": self.sim,
             "robot": self.robot,
             "camera": self.camera,
+            "which": self.which,
             "seed": self.seed,
             "tool": self.tool,
             "poses": self.poses,
@@ -187,6 +191,7 @@ class Options:
             sim=bool(d["sim"]),
             robot=d.get("robot"),
             camera=d.get("camera"),
+            which=d.get("which"),
             seed=int(d.get("seed", 0)),
             tool=d.get("tool"),
             poses=int(d.get("poses", DEFAULT_VIEWS)),
@@ -409,6 +414,11 @@ class Job:
 
     # -- what it is ------------------------------------------------------------------------------
     @property
+    def _camera(self) -> Camera:
+        """The camera calibrated (the profile is narrowed to it: :func:`_load_profile`)."""
+        return self.devices.cameras[self.profile.cameras[0].name]
+
+    @property
     def cam_tool(self) -> str:
         assert self.profile.camera.tool is not None
         return self.profile.camera.tool
@@ -474,7 +484,7 @@ class Job:
 
     def intrinsics(self) -> tuple[np.ndarray, int, int]:
         """The camera's (K, width, height): its own once known, else the profile's nominal ones."""
-        cam = self.devices.camera
+        cam = self._camera
         if cam.K is not None and cam.width and cam.height:
             return np.asarray(cam.K, float), int(cam.width), int(cam.height)
         c = self.profile.camera
@@ -585,7 +595,7 @@ class Job:
             self.live(text)
 
     def _session(self, stops: StopSignals) -> Outcome:
-        cam = self.devices.camera
+        cam = self._camera
         if cam.K is not None and self.K is not None and not np.allclose(cam.K, self.K, atol=1e-6):
             raise RunError("the camera is not the one the calibration began with (its intrinsics differ)")
         self.serial = self.serial or self.profile.camera.serial or cam.serial
@@ -772,7 +782,7 @@ class Job:
 
     def _capture(self) -> Frame:
         """:data:`FRAMES` frames averaged: colour by the mean, depth by the mean of the frames that have it."""
-        frames = [self.devices.camera.capture() for _ in range(FRAMES)]
+        frames = [self._camera.capture() for _ in range(FRAMES)]
         color = np.rint(np.mean([f.color.astype(np.float32) for f in frames], axis=0)).astype(np.uint8)
         depth = np.stack([f.depth_mm.astype(np.float32) for f in frames])
         n = (depth > 0).sum(axis=0)
@@ -928,6 +938,8 @@ class Job:
         except ValueError:
             rel = None
         camera: dict[str, Any] = {"calibration": rel}
+        if self.profile.cameras[0].name != "camera":  # an entry of cameras: (a cell of several)
+            camera = {"name": self.profile.cameras[0].name, **camera}
         if self.profile.camera.serial is None:
             camera["serial"] = self.serial
         cb = self.profile.chessboard
@@ -954,13 +966,20 @@ class Job:
         lines = [
             f"# {self.profile_path.name}: the camera's calibration and the chessboard where it was found",
             f"# ({datetime.now().astimezone().isoformat(timespec='seconds')}, {self.mode}; merge into the profile)",
-            "camera:",
-            f"  calibration: {cam['calibration']}"
-            if cam["calibration"] is not None
-            else f"  # calibration: copy {target} into {base} (or a folder of data_dirs) and name it here",
         ]
+        pad = "  "
+        if "name" in cam:  # an entry of cameras:
+            lines += ["cameras:   # the entry of this camera", f"  - name: {cam['name']}"]
+            pad = "    "
+        else:
+            lines.append("camera:")
+        lines.append(
+            f"{pad}calibration: {cam['calibration']}"
+            if cam["calibration"] is not None
+            else f"{pad}# calibration: copy {target} into {base} (or a folder of data_dirs) and name it here"
+        )
         if "serial" in cam:
-            lines.append(f"  serial: {cam['serial']}   # the file is for this camera")
+            lines.append(f"{pad}serial: {cam['serial']}   # the file is for this camera")
         lines.append(
             f"chessboard: {{pattern: {nums(cb['pattern'])}, square_mm: {cb['square_mm']:g}, pose: {nums(cb['pose'])}}}"
         )
@@ -1121,15 +1140,33 @@ def _rounded(T: np.ndarray, digits: int = 4) -> list[float]:
 
 
 # -- preparing ------------------------------------------------------------------------------------------
-def _load_profile(path: Path) -> tuple[CellProfile, dict]:
+def _load_profile(path: Path, which: str | None = None) -> tuple[CellProfile, dict]:
+    """The cell profile at ``path``, as a cell of the one camera calibrated: ``which``, or the profile's only
+    eye-in-hand camera."""
     profile, lines = load_profile_with_lines(path)
-    cam = profile.camera
+    names = [c.name for c in profile.cameras]
+    if which is not None:
+        if which not in names:
+            raise RunError(f"{path}: --which {which}: no camera {which!r} in the cell (its cameras: {names})")
+        cam = profile.camera_named(which)
+    elif len(names) == 1:
+        cam = profile.cameras[0]
+    else:
+        on_robot = [c.name for c in profile.cameras if c.mounting == "eye_in_hand"]
+        if len(on_robot) != 1:
+            raise RunError(
+                f"{path}: the cell has cameras {names}, {len(on_robot)} of them on the robot: --which NAME says "
+                "which one to calibrate"
+            )
+        cam = profile.camera_named(on_robot[0])
     if cam.mounting == "fixed" or cam.tool is None:
+        which = "the camera" if len(names) == 1 else f"camera {cam.name!r}"
         raise RunError(
-            f"{path}: the camera is fixed (camera.mounting: fixed): it is not hand-eye calibrated on the robot; its "
-            "pose is camera.T_base_cam"
+            f"{path}: {which} is fixed (mounting: fixed): it is not hand-eye calibrated on the robot; its pose is "
+            "its T_base_cam"
         )
-    return profile, lines
+    # the rest of the calibration sees a cell of this one camera
+    return profile.model_copy(update={"camera": cam, "cameras": [cam]}), lines
 
 
 def _devices(opts: Options, loaded: LoadedRecipe, url: RobotURL, tool: str, X_cam_tool: np.ndarray | None, seed: int):
@@ -1149,9 +1186,10 @@ def _devices(opts: Options, loaded: LoadedRecipe, url: RobotURL, tool: str, X_ca
     if world is not None:
         c = profile.camera
         K, w, h = sim_intrinsics(c.width, c.height, c.fx_px)
-        cam = devices.camera
+        cam = devices.cameras[c.name]
         if not (cam.width == w and cam.height == h and cam.K is not None and np.allclose(cam.K, K)):
-            devices.camera = SimInspectionCamera(world, K, w, h, seed=seed)  # the profile's camera, not the D435's
+            # the profile's camera, not the D435's
+            devices.cameras[c.name] = SimInspectionCamera(world, K, w, h, seed=seed)
     return devices
 
 
@@ -1161,7 +1199,7 @@ def prepare(opts: Options, check: bool = False) -> Job:
     without an eye-in-hand camera or a board, too few views, views the robot cannot reach, a poses file that is
     not one) is a :class:`~vision.errors.CellError` naming it."""
     path = Path(opts.profile)
-    profile, lines = _load_profile(path)
+    profile, lines = _load_profile(path, opts.which)
     names = [t.name for t in profile.tools]
     tool = opts.tool or profile.camera.tool
     if tool not in names:
@@ -1286,7 +1324,7 @@ def _prepare_resume(run_dir: Path, lock: RunLock, robot: str | None, speed_scale
     if speed_scale is not None:
         opts.speed_scale = speed_scale
     path = opts.profile
-    profile, lines = _load_profile(path)
+    profile, lines = _load_profile(path, opts.which)
     tool = opts.tool or profile.camera.tool
     if tool not in [t.name for t in profile.tools]:
         raise RunError(f"{run_dir}: damaged run files (run.json: tool {tool!r} is not a tool of the cell)")

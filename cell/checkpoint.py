@@ -140,15 +140,19 @@ def progress_problem(progress: Progress, loaded: LoadedRecipe) -> str | None:
         return "active_tool: not a tool of the cell"
     if progress.holding is not None and progress.holding not in materials:
         return "holding: not a material of the recipe"
-    for key in ("T_flange_cam", "T_tcp_part"):
-        if getattr(progress, key) is not None and not _pose_ok(getattr(progress, key)):
-            return f"{key}: not a rigid 4x4 pose"
-    for key in ("retries", "calibrated_picks", "inspect_unseen"):
+    if progress.T_tcp_part is not None and not _pose_ok(progress.T_tcp_part):
+        return "T_tcp_part: not a rigid 4x4 pose"
+    cameras = {c.name for c in loaded.profile.cameras}
+    for name, cal in progress.calibrations.items():
+        if name not in cameras:
+            return f"calibrations.{name[:40]}: not a camera of the cell"
+        if not _pose_ok(cal.T_flange_cam):
+            return f"calibrations.{name}.T_flange_cam: not a rigid 4x4 pose"
+        if cal.picks < 0 or not 0 <= cal.task <= n:
+            return f"calibrations.{name}: not a task and placement count of the recipe"
+    for key in ("retries", "inspect_unseen"):
         if (getattr(progress, key) or 0) < 0:
             return f"{key}: negative"
-    for key in ("calibrated_task",):
-        if getattr(progress, key) is not None and not 0 <= getattr(progress, key) <= n:
-            return f"{key}: not a task of the recipe"
     for key in ("printed_tasks", "inspected_tasks"):
         if not all(0 <= i < n for i in getattr(progress, key)):
             return f"{key}: not tasks of the recipe"

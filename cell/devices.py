@@ -33,7 +33,7 @@ from drivers.world.render import sim_intrinsics
 from drivers.world.tape import TapeLayup
 from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe
-from recipes.schema import CellProfile
+from recipes.schema import CameraSpec, CellProfile
 from states.context import Progress
 from vision.errors import CellError
 from vision.frame import Frame
@@ -43,11 +43,10 @@ ABB_DEFAULT_PORT = 5000
 _URL = re.compile(r"^(?P<scheme>abb|ur)://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\])(?::(?P<port>\d{1,5}))?/?$")
 
 
-def camera_settings(profile: CellProfile):
-    """The RealSense stream settings of the cell profile's camera."""
+def camera_settings(c: CameraSpec):
+    """The RealSense stream settings of a camera of the cell profile."""
     from drivers.realsense import DepthFilters, StreamSettings
 
-    c = profile.camera
     f = c.filters
     return StreamSettings(
         width=c.width,
@@ -59,24 +58,57 @@ def camera_settings(profile: CellProfile):
     )
 
 
-def make_camera(choice: str | None, profile: CellProfile):
-    """A real camera (not connected): ``realsense``, ``realsense:SERIAL``, a recording file, or the profile's.
+def make_camera(choice: str | None, spec: CameraSpec):
+    """A real camera (not connected): ``realsense``, ``realsense:SERIAL``, a recording file, or what the
+    profile's entry ``spec`` says.
 
     The sim camera is built with the simulated world (``--sim``), not here.
     """
     from drivers.realsense import RealSenseCamera
 
-    text = choice or profile.camera.kind
+    text = choice or spec.kind
     if text == "sim":
         raise DeviceError("the sim camera renders the simulated world: it needs --sim")
     if text == "realsense" or text.startswith("realsense:"):
-        serial = text.partition(":")[2] or profile.camera.serial
-        return RealSenseCamera(serial or None, settings=camera_settings(profile))
+        serial = text.partition(":")[2] or spec.serial
+        return RealSenseCamera(serial or None, settings=camera_settings(spec))
     from pathlib import Path
 
     if not Path(text).is_file():
         raise DeviceError(f"camera {text!r}: expected sim, realsense, realsense:SERIAL or a recording file that exists")
-    return RealSenseCamera(recording=text, settings=camera_settings(profile))
+    return RealSenseCamera(recording=text, settings=camera_settings(spec))
+
+
+def camera_choices(choice: str | None, profile: CellProfile) -> dict[str, str | None]:
+    """``--camera`` for each of the profile's cameras, by name: for a cell of one camera the choice itself; for
+    a cell of several ``NAME=CHOICE[,NAME=CHOICE...]`` (the others as the profile says)."""
+    names = [c.name for c in profile.cameras]
+    if choice is None or len(names) == 1:
+        return {n: choice.removeprefix(f"{n}=") if choice else None for n in names}
+    out: dict[str, str | None] = dict.fromkeys(names)
+    for part in choice.split(","):
+        name, eq, value = part.partition("=")
+        if not eq or not value:
+            raise DeviceError(f"--camera {choice}: the cell has cameras {names}: give NAME=CHOICE for each one meant")
+        if name not in out:
+            raise DeviceError(f"--camera {choice}: no camera {name!r} in the cell (its cameras: {names})")
+        out[name] = value
+    return out
+
+
+def make_cameras(choice: str | None, profile: CellProfile) -> dict[str, Camera]:
+    """The real cameras of a cell (not connected), by name (:func:`camera_choices`, :func:`make_camera`).
+
+    Two live cameras that would open the same device are refused: a cell of several RealSense cameras names
+    each by its serial."""
+    choices = camera_choices(choice, profile)
+    live = [c.name for c in profile.cameras if (choices[c.name] or c.kind) == "realsense" and c.serial is None]
+    if len(live) > 1:
+        raise DeviceError(
+            f"cameras {live} are RealSense cameras without a serial: each would open the first one found; give "
+            "each its serial in the profile (or --camera NAME=realsense:SERIAL)"
+        )
+    return {c.name: make_camera(choices[c.name], c) for c in profile.cameras}
 
 
 @dataclass(frozen=True)
@@ -178,10 +210,11 @@ def make_extruder(choice: str | None, profile: CellProfile):
 # -- the simulated cell's drivers ---------------------------------------------------------------------
 @dataclass
 class SimDrivers:
-    """The simulated drivers of a world, unconnected: a robot and a camera, and what the cell has besides."""
+    """The simulated drivers of a world, unconnected: a robot, the cameras by name, and what the cell has
+    besides."""
 
     robot: SimRobot
-    camera: Camera
+    cameras: dict[str, Camera]
     extruder: SimExtruder | None = None
     profiler: SimProfiler | None = None
     pose_stream: SimPoseStream | None = None
@@ -199,20 +232,16 @@ def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: fl
     renders them all, composited by depth, at the profile's intrinsics."""
     p = loaded.profile
     robot = SimRobot(world, (p.workspace.min, p.workspace.max), p.speeds.max_mm_s, time_scale=time_scale)
-    c = p.camera
-    K, w, h = sim_intrinsics(c.width, c.height, c.fx_px)
-    fixed = pose_from_xyzrpy(c.T_base_cam) if c.mounting == "fixed" else None
-    kinds = sum((bool(world.scene.boxes), world.bed is not None, world.textile is not None))
-    out = SimDrivers(robot, SimCamera(world, seed=seed))
+    out = SimDrivers(robot, {})
+    for i, c in enumerate(p.cameras):
+        # the first camera's noise as it always was; each other camera's its own
+        cam = _sim_camera(world, c, seed if i == 0 else seed * 101 + 7919 * i, mount=i > 0)
+        if len(p.cameras) > 1:  # each camera of the cell its own name and serial, as real ones have
+            cam.name, cam.serial = f"{cam.name}:{c.name}", f"{cam.serial}-{c.name.upper()}"
+        out.cameras[c.name] = cam
     if world.bed is not None:
         out.extruder = SimExtruder(world.bed, world=world)
         robot.motion_listeners.append(out.extruder.motion)
-    if kinds > 1:
-        out.camera = SimCellCamera(world, K, w, h, seed=seed, T_base_cam=fixed)
-    elif world.bed is not None:
-        out.camera = SimBedCamera(world, world.bed, K, w, h, seed=seed)
-    elif world.textile is not None or fixed is not None:
-        out.camera = SimInspectionCamera(world, K, w, h, seed=seed, T_base_cam=fixed)
     spec = p.profiler
     if spec is not None and world.tapes:
         tapes = world.tapes[0] if len(world.tapes) == 1 else TapeLayup(world.tapes)
@@ -227,6 +256,23 @@ def sim_drivers(world: SimWorld, loaded: LoadedRecipe, seed: int, time_scale: fl
         )
         out.pose_stream = SimPoseStream(robot, spec.pose_rate_hz)
     return out
+
+
+def _sim_camera(world: SimWorld, c: CameraSpec, seed: int, mount: bool) -> Camera:
+    """The sim camera of the profile's entry ``c``: it renders what the world holds from where the camera is
+    (``mount``: mounted as the world's ``cam_mounts[c.name]``, else as its first camera; fixed: its
+    ``T_base_cam``)."""
+    K, w, h = sim_intrinsics(c.width, c.height, c.fx_px)
+    fixed = pose_from_xyzrpy(c.T_base_cam) if c.mounting == "fixed" else None
+    name = c.name if mount else None
+    kinds = sum((bool(world.scene.boxes), world.bed is not None, world.textile is not None))
+    if kinds > 1:
+        return SimCellCamera(world, K, w, h, seed=seed, T_base_cam=fixed, mount=name)
+    if world.bed is not None:
+        return SimBedCamera(world, world.bed, K, w, h, seed=seed, mount=name)
+    if world.textile is not None or fixed is not None:
+        return SimInspectionCamera(world, K, w, h, seed=seed, T_base_cam=fixed, mount=name)
+    return SimCamera(world, seed=seed, mount=name)
 
 
 # -- the devices of a run ------------------------------------------------------------------------------
@@ -281,10 +327,10 @@ class RecordingCamera(Lifecycle):
 
 @dataclass
 class Devices:
-    """The run's devices: the guarded robot, the camera, and in a dry or air run the simulated world."""
+    """The run's devices: the guarded robot, the cameras by name, and in a dry or air run the simulated world."""
 
     robot: Robot
-    camera: Camera
+    cameras: dict[str, Camera]
     world: SimWorld | None
     air: AirRobot | None = None
     extruder: Extruder | None = None
@@ -314,7 +360,7 @@ def build_devices(
             )
         real = guard(make_robot(url), loaded.profile, speed_scale)
         ext = make_extruder(extruder, loaded.profile) if prints else None
-        return Devices(real, make_camera(camera, loaded.profile), None, extruder=ext)
+        return Devices(real, make_cameras(camera, loaded.profile), None, extruder=ext)
     if camera not in (None, "sim"):
         raise RunError(f"--camera {camera}: with --sim the camera is the simulated one (it renders the sim world)")
     sim = sim_drivers(world, loaded, seed, time_scale)
@@ -325,7 +371,7 @@ def build_devices(
     if air is not None and scans:
         raise RunError("an air run of a tape scan is not supported: the sim profiler follows the sim robot only")
     robot = guard(air or sim.robot, loaded.profile, speed_scale)
-    return Devices(robot, sim.camera, world, air, ext, sim.profiler, sim.pose_stream)
+    return Devices(robot, sim.cameras, world, air, ext, sim.profiler, sim.pose_stream)
 
 
 def check_vacuum_inputs(robot: Robot, loaded: LoadedRecipe) -> None:
@@ -344,7 +390,8 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
     """Connect every device (reporting all failures at once), declare the tool, and in an air run put the
     simulated flange where the real one is."""
     connect_all(
-        {"robot": devices.robot, "camera": devices.camera}
+        {"robot": devices.robot}
+        | {(f"camera {n!r}" if len(devices.cameras) > 1 else "camera"): c for n, c in devices.cameras.items()}
         | ({"extruder": devices.extruder} if devices.extruder is not None else {})
         | ({"profiler": devices.profiler} if devices.profiler is not None else {})
         | ({"pose stream": devices.pose_stream} if devices.pose_stream is not None else {})
@@ -364,7 +411,7 @@ def start_devices(devices: Devices, loaded: LoadedRecipe, progress: Progress) ->
 
 def close_devices(devices: Devices) -> None:
     """Close every device of a run that will not start (each one tried, whatever the others do)."""
-    for dev in (devices.robot, devices.camera, devices.extruder, devices.profiler, devices.pose_stream):
+    for dev in (devices.robot, *devices.cameras.values(), devices.extruder, devices.profiler, devices.pose_stream):
         if dev is None:
             continue
         try:

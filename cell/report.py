@@ -113,9 +113,11 @@ def summarise(
         "wall_seconds": round(wall_s, 2),
         "run_dir": run_dir,
         "robot": str(ctx.robot.name),
-        "camera": ctx.camera.name,
+        "camera": ctx.cameras[ctx.profile.cameras[0].name].name,
         "inspect": _inspect_stats(progress),
     }
+    if len(ctx.cameras) > 1:
+        summary["cameras"] = {n: c.name for n, c in ctx.cameras.items()}
     if resumed is not None:
         summary["resumed"] = {"from_state": resumed.from_state, "earlier_faults": list(progress.faults[:earlier])}
     if ctx.print_report is not None:

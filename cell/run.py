@@ -31,6 +31,7 @@ from cell.machine import CellMachine
 from cell.report import CARRIED_TRUTH, ProgressLine, Resumed, carried_truth, live_line, summarise
 from cell.runs import RunError, RunLock, RunStore, write_json_atomic
 from cell.stopping import StopRequested, StopSignals, stop_signals
+from drivers.protocols import Camera
 from drivers.realsense import RecordingWriter
 from drivers.world.build import build_sim
 from drivers.world.faults import FaultPlan
@@ -154,11 +155,24 @@ def _extruder_off(devices: Devices, store: RunStore) -> None:
 
 def _close_run_devices(devices: Devices, store: RunStore) -> None:
     others = [d for d in (devices.extruder, devices.profiler, devices.pose_stream) if d is not None]
-    for dev in (devices.robot, devices.camera, *others):
+    for dev in (devices.robot, *devices.cameras.values(), *others):
         try:
             dev.close()
         except CellError as exc:  # a robot that dropped the connection cannot say goodbye
             store.event("close_failed", device=dev.name, error=str(exc))
+
+
+def _recording(cameras: dict[str, Camera], path: Path) -> dict[str, Camera]:
+    """Each camera also writing every frame it captures to a recording: ``path`` for a cell of one camera; for
+    several, one file each, the camera's name before the suffix (``rec.db3``: ``rec.top.db3``...)."""
+    one = len(cameras) == 1
+    return {
+        n: RecordingCamera(
+            c,
+            RecordingWriter(path if one else path.with_name(f"{path.stem}.{n}{path.suffix}"), serial=c.serial or "sim"),
+        )
+        for n, c in cameras.items()
+    }
 
 
 def _add_wall_time(store: RunStore, seconds: float) -> float:
@@ -189,7 +203,7 @@ def _context(loaded: LoadedRecipe, devices: Devices, store: RunStore, progress: 
 
     return RunContext(
         robot=devices.robot,
-        camera=devices.camera,
+        cameras=devices.cameras,
         loaded=loaded,
         event=store.event,
         save_frame=store.save_frame,
@@ -251,8 +265,7 @@ def run_recipe(
             raise RunError("--time-scale paces the simulated cell: it needs --sim")
         devices = build_devices(loaded, url, world, seed, speed_scale, camera, extruder, time_scale)
         if record is not None:
-            serial = devices.camera.serial or "sim"
-            devices.camera = RecordingCamera(devices.camera, RecordingWriter(record, serial=serial))
+            devices.cameras = _recording(devices.cameras, Path(record))
         # the tool on the flange at start: the sim's, or on the real cell the profile's first (docs say so)
         progress = Progress(active_tool=world.active_tool if world is not None else loaded.profile.tools[0].name)
         start_devices(devices, loaded, progress)  # before the run folder: a cell that cannot start leaves none

@@ -37,7 +37,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from recipes.errors import Problem, RecipeError
-from recipes.schema import CellProfile, MaterialsBlock, PrintTask, Recipe
+from recipes.schema import CameraSpec, CellProfile, MaterialsBlock, PrintTask, Recipe, task_camera
 from recipes.yaml_lines import Refused, column_of, line_of, load_yaml_with_lines
 from vision.frame import MAX_FRAME_PIXELS, file_kind
 from vision.materials import Material
@@ -327,8 +327,33 @@ def load_profile_with_lines(path: str | Path) -> tuple[CellProfile, dict]:
     """:func:`load_profile`, and where each field is in the file."""
     path = Path(path)
     profile, lines = _load_with_lines(path, CellProfile)
-    _raise(_check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
+    problems = [_problem(path, lines, loc, msg) for loc, msg in camera_problems(profile)]
+    _raise(problems + _check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
     return profile, lines
+
+
+def camera_problems(profile: CellProfile) -> list[tuple[tuple, str]]:
+    """The cameras' cross-references: unique names, tools of the cell, one default camera per task kind."""
+    out: list[tuple[tuple, str]] = []
+    tools = [t.name for t in profile.tools]
+    seen: set[str] = set()
+    for cam, where in _cameras_at(profile):
+        if cam.name in seen:
+            out.append(((*where, "name"), f"camera names must be unique: {cam.name!r} is used twice"))
+        seen.add(cam.name)
+        if cam.tool is not None and cam.tool not in tools:
+            out.append(((*where, "tool"), f"camera {cam.name!r} is on tool {cam.tool!r}, not one of the tools {tools}"))
+    for use in ("pick_place", "print", "inspect"):
+        default = [(c, w) for c, w in _cameras_at(profile) if use in c.default_for]
+        if len(default) > 1:
+            names = [c.name for c, _ in default]
+            out.append(
+                (
+                    (*default[1][1], "default_for"),
+                    f"cameras {names} are all default_for {use}: one camera is the default for a kind",
+                )
+            )
+    return out
 
 
 def _problem(file: Path, lines: dict, loc: tuple, message: str) -> Problem:
@@ -357,9 +382,10 @@ def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[
         else:
             roots.append(d)
     profile._data_roots = roots
-    cam = profile.camera
-    if cam.calibration is not None:
-        loc = ("camera", "calibration")
+    for cam, where in _cameras_at(profile):
+        if cam.calibration is None:
+            continue
+        loc = (*where, "calibration")
         allowed = [base, *roots, BUNDLED]
         try:
             file = resolve_named_file(cam.calibration, base, allowed)
@@ -382,18 +408,26 @@ def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[
     return problems
 
 
+def _cameras_at(profile: CellProfile) -> list[tuple[CameraSpec, tuple]]:
+    """The profile's cameras, each with where it is written (``camera`` or ``cameras[i]``)."""
+    if profile.camera is not None:
+        return [(profile.camera, ("camera",))]
+    return [(c, ("cameras", i)) for i, c in enumerate(profile.cameras)]
+
+
 def _profile_costs(profile: CellProfile, path: Path, lines: dict) -> list[Problem]:
     out = []
-    cam = profile.camera
-    if cam.width * cam.height > MAX_FRAME_PIXELS:
-        out.append(
-            _problem(
-                path,
-                lines,
-                ("camera", "width"),
-                f"a {cam.width} x {cam.height} camera: more than the {MAX_FRAME_PIXELS} pixels of the largest frame",
+    for cam, where in _cameras_at(profile):
+        if cam.width * cam.height > MAX_FRAME_PIXELS:
+            out.append(
+                _problem(
+                    path,
+                    lines,
+                    (*where, "width"),
+                    f"a {cam.width} x {cam.height} camera: more than the {MAX_FRAME_PIXELS} pixels of the largest "
+                    "frame",
+                )
             )
-        )
     if max(profile.chessboard.pattern) > MAX_BOARD_CORNERS:
         out.append(
             _problem(
@@ -500,6 +534,19 @@ def check_recipe_against_profile(recipe: Recipe, profile: CellProfile) -> list[t
     zones = [z.name for z in profile.pickup_zones or []]
     lo, hi = profile.workspace.min, profile.workspace.max
     for i, task in enumerate(recipe.tasks):
+        try:
+            cam = task_camera(profile, task)
+        except KeyError as exc:
+            out.append((("tasks", i, "camera") if getattr(task, "camera", None) else ("tasks", i), exc.args[0]))
+        else:
+            if cam is not None and cam.mounting == "fixed" and task.kind in ("pick_place", "print"):
+                out.append(
+                    (
+                        ("tasks", i, "camera") if task.camera else ("tasks", i),
+                        f"camera {cam.name!r} is fixed: a {task.kind} task takes its camera to where it looks "
+                        "(an eye-in-hand one)",
+                    )
+                )
         if task.kind == "print":
             out += _check_print_task(i, task, profile)
             continue
@@ -735,7 +782,10 @@ def _check_inspect_task(i: int, task, profile: CellProfile) -> list[tuple[tuple,
                     f"{MAX_MESH_NODES}",
                 )
             )
-        cam = profile.camera
+        try:
+            cam = task_camera(profile, task)
+        except KeyError:
+            return out  # reported with the task's camera
         if cam.mounting == "eye_in_hand":
             if not task.views:
                 out.append((("tasks", i, "views"), "an eye-in-hand camera needs views: camera poses to capture from"))

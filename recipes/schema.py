@@ -148,9 +148,19 @@ class DepthFiltersSpec(_Strict):
     )
 
 
-class CameraSpec(_Strict):
-    """The eye-in-hand camera."""
+#: What a task uses a camera for: its kind (a fibre inspection is ``inspect``; a tape scan uses the profiler).
+CameraUse = Literal["pick_place", "print", "inspect"]
 
+
+class CameraSpec(_Strict):
+    """A camera of the cell: eye-in-hand on a tool, or fixed."""
+
+    name: MaterialName = Field("camera", description="Name of the camera (tasks name it in camera:)")
+    default_for: list[CameraUse] = Field(
+        default_factory=list,
+        description="The task kinds (pick_place, print, inspect) that use this camera unless they name one; "
+        "a cell of one camera uses it for everything",
+    )
     kind: Literal["sim", "realsense"] = Field(description="sim (rendered by the simulated cell) or realsense")
     serial: str | None = Field(None, description="Camera serial number (realsense; also checked against calibration)")
     width: PositiveInt = Field(1280, description="Stream width, pixels (depth and colour)")
@@ -290,7 +300,13 @@ class CellProfile(_Strict):
     name: str = Field(description="Name of the cell")
     robot: RobotSpec
     tools: list[ToolSpec] = Field(min_length=1, description="The tools of the cell")
-    camera: CameraSpec
+    camera: CameraSpec | None = Field(None, description="The cell's camera (a cell of one camera)")
+    cameras: list[CameraSpec] = Field(
+        default_factory=list,
+        max_length=8,
+        description="The cell's cameras, each with a name (a cell of several: an eye-in-hand D435, a print camera, a "
+        "fixed inspection camera); give camera: or cameras:",
+    )
     chessboard: ChessboardSpec
     pickup_zones: list[ZoneSpec] = Field(default_factory=list, description="Where parts are picked from")
     assembly: AssemblySpec | None = Field(None, description="The assembly table (cells that pick and place)")
@@ -316,8 +332,14 @@ class CellProfile(_Strict):
         names = [t.name for t in self.tools]
         if len(set(names)) != len(names):
             raise ValueError(f"tool names must be unique, got {names}")
-        if self.camera.tool is not None and self.camera.tool not in names:
-            raise ValueError(f"camera.tool {self.camera.tool!r} is not one of the tools {names}")
+        if self.camera is None and not self.cameras:
+            raise ValueError("the cell has no camera: give camera: (one) or cameras: (a list of named ones)")
+        if self.camera is not None and self.cameras:
+            raise ValueError("give the cell's camera as camera: (one) or cameras: (a list of named ones), not both")
+        if self.camera is not None:
+            self.cameras = [self.camera]
+        # the cameras' names, tools and defaults are checked by the loader (recipes.loader.camera_problems),
+        # which names the line of each
         if self.profiler is not None and self.profiler.tool not in names:
             raise ValueError(f"profiler.tool {self.profiler.tool!r} is not one of the tools {names}")
         zones = [z.name for z in self.pickup_zones]
@@ -327,6 +349,28 @@ class CellProfile(_Strict):
 
     def tool(self, name: str) -> ToolSpec:
         return next(t for t in self.tools if t.name == name)
+
+    def camera_named(self, name: str) -> CameraSpec:
+        """The camera called ``name`` (``KeyError`` naming the cameras there are)."""
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(f"no camera {name!r} in cell {self.name!r} (its cameras: {[c.name for c in self.cameras]})")
+
+    def camera_for(self, use: str, name: str | None = None) -> CameraSpec:
+        """The camera a task of kind ``use`` takes: the one it names, else the cell's default for its kind, else
+        the cell's only camera (``KeyError`` saying which to name when that leaves a choice)."""
+        if name is not None:
+            return self.camera_named(name)
+        for c in self.cameras:
+            if use in c.default_for:
+                return c
+        if len(self.cameras) == 1:
+            return self.cameras[0]
+        raise KeyError(
+            f"the cell has cameras {[c.name for c in self.cameras]} and none is default_for {use}: name the one "
+            "this task uses (camera: NAME)"
+        )
 
     def zone(self, name: str) -> ZoneSpec:
         return next(z for z in self.pickup_zones if z.name == name)
@@ -377,6 +421,9 @@ class PickPlaceTask(_Strict):
     materials: list[MaterialName] = Field(min_length=1, description="Materials this task picks (any of them)")
     tool: MaterialName = Field(description="Tool to pick with (a tool of the cell profile)")
     zone: MaterialName = Field(description="Pickup zone to pick from (a zone of the cell profile)")
+    camera: MaterialName | None = Field(
+        None, description="The camera this task uses (a name from the cell's cameras); default: the cell's for its kind"
+    )
     targets: list[Pose6] | None = Field(
         None, description="Placement poses of the parts' bottom-face centres, in order (x along the part's length)"
     )
@@ -470,6 +517,9 @@ class PrintTask(_Strict):
     name: str | None = Field(None, description="Name of the task in logs")
     tool: MaterialName = Field(description="The extruder tool (a tool of kind extruder in the cell profile)")
     toolpath: ToolpathSpec = Field(description="The polylines to print, in the bed frame")
+    camera: MaterialName | None = Field(
+        None, description="The camera this task uses (a name from the cell's cameras); default: the cell's for its kind"
+    )
     bead_width_mm: PositiveFloat = Field(description="Expected bead width, mm")
     speed_mm_s: PositiveFloat = Field(description="Print speed along the path, mm/s")
     nozzle_temperature_c: float = Field(gt=150, lt=300, description="Nozzle temperature, degrees C")
@@ -523,6 +573,9 @@ class FibreInspectTask(_Strict):
     name: str | None = Field(None, description="Name of the task in logs")
     tool: MaterialName = Field(description="The tool carrying the camera (eye-in-hand), or any tool (fixed camera)")
     space: SpaceSpec = Field(description="The space of interest: points outside are not the part")
+    camera: MaterialName | None = Field(
+        None, description="The camera this task uses (a name from the cell's cameras); default: the cell's for its kind"
+    )
     views: list[Pose6] = Field(
         default_factory=list,
         description="Camera poses T_base_cam to capture from (eye-in-hand); empty with a fixed camera (one shot)",
@@ -595,6 +648,20 @@ Task = Annotated[
     | Annotated[TapeInspectTask, Tag("inspect/tape")],
     Discriminator(_task_tag),
 ]
+
+
+def camera_use(task) -> str | None:
+    """What a task uses a camera for (a :data:`CameraUse`), or None: a tape scan uses the profiler."""
+    if task.kind == "inspect":
+        return "inspect" if task.inspect == "fibre" else None
+    return task.kind
+
+
+def task_camera(profile: CellProfile, task) -> CameraSpec | None:
+    """The camera ``task`` uses in the cell ``profile`` (None: it uses none); ``KeyError`` as
+    :meth:`CellProfile.camera_for`."""
+    use = camera_use(task)
+    return None if use is None else profile.camera_for(use, getattr(task, "camera", None))
 
 
 class CalibrationPolicy(_Strict):

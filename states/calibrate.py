@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from states.context import RunContext
+from states.context import CameraCalibration, RunContext
 from states.triggers import Trigger
 from vision.calibration import BoardSpec, calibrate_single_shot
 from vision.errors import CalibrationError
@@ -16,8 +16,9 @@ def run(ctx: RunContext) -> Trigger:
     board = ctx.profile.chessboard
     ctx.travel(pose_from_xyzrpy(ctx.profile.poses.calibration) @ invert(ctx.T_tcp_cam()))
     n = len(ctx.progress.placements)
-    frame = ctx.capture(f"calibrate_{n:03d}")
-    ctx.keep(f"calibrate_{n:03d}", frame, decision=True)
+    label = f"calibrate_{n:03d}" if len(ctx.profile.cameras) == 1 else f"calibrate_{ctx.camera_spec.name}_{n:03d}"
+    frame = ctx.capture(label)
+    ctx.keep(label, frame, decision=True)
     T_base_tcp = ctx.robot.tcp_pose()
     result = calibrate_single_shot(
         frame,
@@ -45,12 +46,14 @@ def run(ctx: RunContext) -> Trigger:
                 "says, or has the camera been knocked?"
             )
     before = ctx.T_tcp_cam()
-    ctx.progress.T_flange_cam = (ctx.T_flange_tcp() @ result.T_tcp_cam).tolist()
-    ctx.progress.calibrated_picks = n
-    ctx.progress.calibrated_task = ctx.progress.task
+    name = ctx.camera_spec.name
+    ctx.progress.calibrations[name] = CameraCalibration(
+        (ctx.T_flange_tcp() @ result.T_tcp_cam).tolist(), picks=n, task=ctx.progress.task
+    )
     dt, dr = pose_difference(before, result.T_tcp_cam)
     ctx.event(
         "calibrated",
+        camera=name,
         rms_mm=round(result.rms_mm, 4),
         reprojection_px=round(result.reprojection_rms_px, 4),
         change_mm=round(dt, 3),

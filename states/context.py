@@ -15,7 +15,15 @@ import numpy as np
 
 from drivers.protocols import Camera, Extruder, PoseStream, Profiler, Robot
 from recipes.loader import LoadedRecipe
-from recipes.schema import FibreInspectTask, PickPlaceTask, PrintTask, TapeInspectTask, ToolSpec
+from recipes.schema import (
+    CameraSpec,
+    FibreInspectTask,
+    PickPlaceTask,
+    PrintTask,
+    TapeInspectTask,
+    ToolSpec,
+    task_camera,
+)
 from vision.calibration import load_calibration
 from vision.detect import Detection
 from vision.errors import CellError
@@ -63,6 +71,15 @@ class RowState:
 
 
 @dataclass
+class CameraCalibration:
+    """A camera's mounting on the flange as the chessboard calibration found it, and when."""
+
+    T_flange_cam: list[list[float]]
+    picks: int  # number of placements when calibrated
+    task: int  # the task it was calibrated for
+
+
+@dataclass
 class Progress:
     """What has been done: the serialisable part of the context (the checkpoint)."""
 
@@ -70,9 +87,8 @@ class Progress:
     placements: list[Placement] = field(default_factory=list)
     rows: dict[int, RowState] = field(default_factory=dict)
     active_tool: str | None = None
-    T_flange_cam: list[list[float]] | None = None  # calibrated camera mounting on the flange
-    calibrated_picks: int | None = None  # number of placements when last calibrated
-    calibrated_task: int | None = None
+    #: the eye-in-hand cameras calibrated so far, by name (the last calibration of each)
+    calibrations: dict[str, CameraCalibration] = field(default_factory=dict)
     holding: str | None = None  # material held
     T_tcp_part: list[list[float]] | None = None
     retries: int = 0
@@ -92,9 +108,7 @@ class Progress:
             "placements": [p.__dict__ for p in self.placements],
             "rows": {str(k): v.__dict__ for k, v in self.rows.items()},
             "active_tool": self.active_tool,
-            "T_flange_cam": self.T_flange_cam,
-            "calibrated_picks": self.calibrated_picks,
-            "calibrated_task": self.calibrated_task,
+            "calibrations": {k: dict(c.__dict__) for k, c in self.calibrations.items()},
             "holding": self.holding,
             "T_tcp_part": self.T_tcp_part,
             "retries": self.retries,
@@ -108,10 +122,21 @@ class Progress:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Progress:
-        p = cls(**{k: v for k, v in d.items() if k not in ("placements", "rows")})
+        nested = ("placements", "rows", "calibrations", *LEGACY_CALIBRATION)
+        p = cls(**{k: v for k, v in d.items() if k not in nested})
         p.placements = [Placement(**x) for x in d.get("placements", [])]
         p.rows = {int(k): RowState(**v) for k, v in d.get("rows", {}).items()}
+        p.calibrations = {k: CameraCalibration(**v) for k, v in d.get("calibrations", {}).items()}
+        if d.get("T_flange_cam") is not None:  # a checkpoint of a cell of one camera, written before cameras:
+            p.calibrations.setdefault(
+                "camera",
+                CameraCalibration(d["T_flange_cam"], d.get("calibrated_picks") or 0, d.get("calibrated_task") or 0),
+            )
         return p
+
+
+#: the keys of a checkpoint written before a cell could have several cameras (one camera, called ``camera``)
+LEGACY_CALIBRATION = ("T_flange_cam", "calibrated_picks", "calibrated_task")
 
 
 @dataclass
@@ -119,7 +144,7 @@ class RunContext:
     """Everything a routine needs. ``event`` logs, ``save_frame`` and ``save_image`` keep artifacts."""
 
     robot: Robot
-    camera: Camera
+    cameras: dict[str, Camera]  # the cell's cameras by the names the profile gives them
     loaded: LoadedRecipe
     event: Callable[..., None]
     save_frame: Callable[[str, Frame, bool], str]
@@ -142,7 +167,7 @@ class RunContext:
     chosen: Detection | None = None
     verify_failures: int = 0
     error: BaseException | None = None
-    _calibration_file: np.ndarray | None = None  # T_tcp_cam read from the profile's calibration file
+    _calibration_files: dict[str, np.ndarray] = field(default_factory=dict)  # T_tcp_cam of each camera's file
 
     # -- structure --------------------------------------------------------------------------------
     @property
@@ -166,28 +191,47 @@ class RunContext:
     def T_flange_tcp(self, tool: str | None = None) -> np.ndarray:
         return pose_from_xyzrpy(self.tool_spec(tool).tcp)
 
-    # -- the camera mounting ----------------------------------------------------------------------
+    # -- the camera in use, and its mounting ---------------------------------------------------------
+    @property
+    def camera_spec(self) -> CameraSpec:
+        """The profile's entry of the camera in use: the current task's (the one it names, or the cell's default
+        for its kind); between tasks, or for a task that uses none (a tape scan), the cell's first."""
+        task = self.task()
+        spec = None if task is None else task_camera(self.profile, task)
+        return spec if spec is not None else self.profile.cameras[0]
+
+    @property
+    def camera(self) -> Camera:
+        """The camera in use (:attr:`camera_spec`)."""
+        return self.cameras[self.camera_spec.name]
+
     def T_flange_cam(self) -> np.ndarray:
-        """The camera on the flange: calibrated if it has been, else the profile's nominal mounting."""
-        if self.progress.T_flange_cam is not None:
-            return np.array(self.progress.T_flange_cam)
+        """The camera in use on the flange: calibrated if it has been, else the profile's nominal mounting."""
+        cal = self.progress.calibrations.get(self.camera_spec.name)
+        if cal is not None:
+            return np.array(cal.T_flange_cam)
         nominal = self._nominal_T_flange_cam()
         if nominal is None:
-            raise RoutineError("the camera has no mounting: calibrate first or give camera.T_tcp_cam")
+            raise RoutineError(
+                f"camera {self.camera_spec.name!r} has no mounting: calibrate first or give its T_tcp_cam"
+            )
         return nominal
 
     def _nominal_T_flange_cam(self) -> np.ndarray | None:
-        """The mounting the profile gives: its calibration file if it names one, else ``T_tcp_cam``.
+        """The mounting the profile gives the camera in use: its calibration file if it names one, else
+        ``T_tcp_cam``.
 
         A calibration file made for another camera or tool is refused (``CalibrationError``).
         """
-        cam = self.profile.camera
+        cam = self.camera_spec
         if cam.calibration is not None:
-            if self._calibration_file is None:
+            if cam.name not in self._calibration_files:
                 path = (self.loaded.profile_path.parent / cam.calibration).resolve()
                 serial = cam.serial or self.camera.serial
-                self._calibration_file = load_calibration(path, camera_serial=serial, tool=cam.tool).T_tcp_cam
-            return self.T_flange_tcp(cam.tool) @ self._calibration_file
+                self._calibration_files[cam.name] = load_calibration(
+                    path, camera_serial=serial, tool=cam.tool
+                ).T_tcp_cam
+            return self.T_flange_tcp(cam.tool) @ self._calibration_files[cam.name]
         if cam.T_tcp_cam is None:
             return None
         return self.T_flange_tcp(cam.tool) @ pose_from_xyzrpy(cam.T_tcp_cam)
@@ -212,7 +256,7 @@ class RunContext:
         """Capture a frame and fill in ``T_base_cam``: from the robot pose and the camera mounting, or a fixed
         camera's calibrated pose."""
         frame = self.camera.capture()
-        cam = self.profile.camera
+        cam = self.camera_spec
         if cam.mounting == "fixed":
             frame.T_base_cam = pose_from_xyzrpy(cam.T_base_cam)
         else:

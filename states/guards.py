@@ -34,18 +34,20 @@ def calibration_due(ctx: RunContext) -> bool:
     """The recipe's calibration policy (``calibration.every``) asks to calibrate the camera mounting now."""
     every = ctx.recipe.calibration.every
     p = ctx.progress
-    if every == "never" or ctx.profile.camera.mounting == "fixed":
-        return False  # a fixed camera has its calibrated T_base_cam; the chessboard routine is hand-eye
     task = ctx.task()
     if task is not None and task.kind == "inspect" and task.inspect == "tape":
         return False  # the profiler scans; the camera is not used
-    if p.T_flange_cam is None:
+    cam = ctx.camera_spec  # the camera this task uses: each eye-in-hand camera is calibrated on its own
+    if every == "never" or cam.mounting == "fixed":
+        return False  # a fixed camera has its calibrated T_base_cam; the chessboard routine is hand-eye
+    cal = p.calibrations.get(cam.name)
+    if cal is None:
         return True
     if every == "once":
         return False
     if every == "task":
-        return p.calibrated_task != p.task
-    return p.calibrated_picks != len(p.placements)  # "pick": before every pick
+        return cal.task != p.task
+    return cal.picks != len(p.placements)  # "pick": before every pick
 
 
 def task_is_print(ctx: RunContext) -> bool:

@@ -24,7 +24,7 @@ from vision.poses import invert, pose_from_xyzrpy
 def capture_views(ctx: RunContext, task: FibreInspectTask, prefix: str) -> list:
     """The frames of the task's views (eye-in-hand), or the fixed camera's one frame."""
     frames = []
-    if ctx.profile.camera.mounting == "fixed":
+    if ctx.camera_spec.mounting == "fixed":
         frames.append(ctx.capture(f"{prefix}_000"))
     else:
         T_cam_tcp = invert(ctx.T_tcp_cam())

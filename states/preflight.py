@@ -45,7 +45,7 @@ from recipes.loader import (
     load_recipe,
     toolpath_of,
 )
-from recipes.schema import CellProfile, FillRows, PickPlaceTask
+from recipes.schema import CameraSpec, CellProfile, FillRows, PickPlaceTask, task_camera
 from recipes.yaml_lines import line_of
 from states.context import CLEARANCE_MM, PRESS_MM, RowState
 from states.inspect_tape import LEAD_MM
@@ -125,8 +125,8 @@ def check_plan(loaded: LoadedRecipe) -> list[Problem]:
     _check_cups(report, loaded)
     _check_targets(report, loaded)
     _check_speeds(report, loaded)
-    flange_cam = _flange_cam(report, loaded.profile, loaded.profile_path)
-    for move in recipe_moves(loaded, flange_cam):
+    flange_cams = _flange_cams(report, loaded.profile, loaded.profile_path)
+    for move in recipe_moves(loaded, flange_cams):
         _check_move(report, profile, move)
     return report.problems
 
@@ -137,8 +137,8 @@ def check_profile(path: str | Path) -> CellProfile:
     profile, lines = load_profile_with_lines(path)
     report = _Report(None, path, lines)
     _check_profile_geometry(report, profile)
-    flange_cam = _flange_cam(report, profile, path)
-    for move in profile_moves(profile, flange_cam, [t.name for t in profile.tools]):
+    flange_cams = _flange_cams(report, profile, path)
+    for move in profile_moves(profile, flange_cams, [t.name for t in profile.tools]):
         _check_move(report, profile, move)
     _raise(report.problems)
     return profile
@@ -147,10 +147,20 @@ def check_profile(path: str | Path) -> CellProfile:
 # ------------------------------------------------------------------------------------------------
 # The poses a plan implies
 # ------------------------------------------------------------------------------------------------
-def _flange_cam(report: _Report, profile: CellProfile, profile_path: Path) -> np.ndarray | None:
+def _flange_cams(report: _Report, profile: CellProfile, profile_path: Path) -> dict[str, np.ndarray | None]:
+    """Each camera's nominal pose on the flange, by name (:func:`_flange_cam`)."""
+    out = {}
+    for i, cam in enumerate(profile.cameras):
+        where = ("camera",) if profile.camera is not None else ("cameras", i)
+        out[cam.name] = _flange_cam(report, profile, profile_path, cam, where)
+    return out
+
+
+def _flange_cam(
+    report: _Report, profile: CellProfile, profile_path: Path, cam: CameraSpec, where: tuple
+) -> np.ndarray | None:
     """The camera's nominal pose on the flange (the calibration file's, else ``T_tcp_cam``); None for a fixed
     camera or one without a mounting."""
-    cam = profile.camera
     if cam.mounting == "fixed" or cam.tool is None:
         return None
     T_flange_tcp = pose_from_xyzrpy(profile.tool(cam.tool).tcp)
@@ -164,9 +174,17 @@ def _flange_cam(report: _Report, profile: CellProfile, profile_path: Path) -> np
             serial = cam.serial if cam.serial is not None else _file_serial(path)
             return T_flange_tcp @ load_calibration(path, camera_serial=serial, tool=cam.tool).T_tcp_cam
         except (CellError, OSError, ValueError) as exc:
-            report.add("profile", ("camera", "calibration"), f"calibration file {cam.calibration}: {exc}")
+            report.add("profile", (*where, "calibration"), f"calibration file {cam.calibration}: {exc}")
             return None
     return None if cam.T_tcp_cam is None else T_flange_tcp @ pose_from_xyzrpy(cam.T_tcp_cam)
+
+
+def _task_camera(profile: CellProfile, task) -> CameraSpec | None:
+    """The camera ``task`` uses; None if it uses none or names none the cell has (load_recipe names that)."""
+    try:
+        return task_camera(profile, task)
+    except KeyError:
+        return None
 
 
 def _file_serial(path: Path) -> str:
@@ -197,14 +215,18 @@ def _camera_tcps(
     return [T_base_cam @ T_cam_tcp, T_base_cam @ flip @ T_cam_tcp]
 
 
-def profile_moves(profile: CellProfile, flange_cam: np.ndarray | None, tools: list[str]) -> Iterator[Move]:
-    """The poses of the cell itself with each of ``tools``: home, the calibration view, the tool rack."""
+def profile_moves(profile: CellProfile, flange_cams: dict[str, np.ndarray | None], tools: list[str]) -> Iterator[Move]:
+    """The poses of the cell itself with each of ``tools``: home, the calibration view of each camera on the
+    flange (``flange_cams``: their mountings by name), the tool rack."""
     for tool in tools:
         T_flange_tcp = pose_from_xyzrpy(profile.tool(tool).tcp)
         yield Move("profile", ("poses", "home"), f"home with tool {tool!r}", pose_from_xyzrpy(profile.poses.home), tool)
-        if flange_cam is not None:
+        for name, flange_cam in flange_cams.items():
+            if flange_cam is None:
+                continue
+            which = f"camera {name!r}'s" if len(profile.cameras) > 1 else "the"
             for T in _camera_tcps(flange_cam, T_flange_tcp, pose_from_xyzrpy(profile.poses.calibration)):
-                yield Move("profile", ("poses", "calibration"), f"the calibration view with tool {tool!r}", T, tool)
+                yield Move("profile", ("poses", "calibration"), f"{which} calibration view with tool {tool!r}", T, tool)
         spec = profile.tool(tool)
         if spec.rack_pose is not None:
             T = pose_from_xyzrpy(spec.rack_pose) @ T_flange_tcp
@@ -215,14 +237,22 @@ def profile_moves(profile: CellProfile, flange_cam: np.ndarray | None, tools: li
             yield Move("profile", ("tools", k, "rack_pose"), f"above tool {tool!r} in the rack", above, tool)
 
 
-def recipe_moves(loaded: LoadedRecipe, flange_cam: np.ndarray | None) -> Iterator[Move]:
-    """Every pose the recipe's tasks imply (see the module docstring), then the cell's with their tools."""
+def recipe_moves(loaded: LoadedRecipe, flange_cams: dict[str, np.ndarray | None]) -> Iterator[Move]:
+    """Every pose the recipe's tasks imply (see the module docstring), then the cell's with their tools;
+    ``flange_cams``: the cameras' mountings on the flange by name (None: fixed, or no mounting)."""
     profile = loaded.profile
     tools = list(dict.fromkeys(t.tool for t in loaded.recipe.tasks if t.tool in {s.name for s in profile.tools}))
-    yield from profile_moves(profile, flange_cam if loaded.recipe.calibration.every != "never" else None, tools)
+    used = set()
+    for task in loaded.recipe.tasks:
+        cam = _task_camera(profile, task)
+        used |= set() if cam is None else {cam.name}
+    calibrated = {n: m for n, m in flange_cams.items() if n in used and loaded.recipe.calibration.every != "never"}
+    yield from profile_moves(profile, calibrated, tools)
     for i, task in enumerate(loaded.recipe.tasks):
         if task.tool not in {s.name for s in profile.tools}:
             continue  # named by load_recipe
+        cam = _task_camera(profile, task)
+        flange_cam = None if cam is None else flange_cams.get(cam.name)
         T_flange_tcp = pose_from_xyzrpy(profile.tool(task.tool).tcp)
         if task.kind == "pick_place":
             yield from _pick_moves(loaded, i, task, flange_cam, T_flange_tcp)
@@ -231,7 +261,7 @@ def recipe_moves(loaded: LoadedRecipe, flange_cam: np.ndarray | None) -> Iterato
             yield from _print_moves(loaded, i, task)
         elif task.inspect == "tape":
             yield from _tape_moves(loaded, i, task)
-        elif flange_cam is not None and profile.camera.mounting == "eye_in_hand":
+        elif flange_cam is not None:
             for k, view in enumerate(task.views):
                 for T in _camera_tcps(flange_cam, T_flange_tcp, pose_from_xyzrpy(view)):
                     yield Move("recipe", ("tasks", i, "views", k), f"view {k}", T, task.tool)

@@ -55,6 +55,9 @@ def register(sub) -> None:
         help="sim, abb://HOST[:PORT] or ur://HOST (default: the profile's); with --sim and a real robot an air run",
     )
     c.add_argument("--camera", metavar="CAMERA", help="without --sim: realsense, realsense:SERIAL or a recording file")
+    c.add_argument(
+        "--which", metavar="NAME", help="which camera of a cell of several eye-in-hand cameras (cameras: NAME)"
+    )
     c.add_argument("--tool", metavar="NAME", help="the tool on the flange (default: the camera's, camera.tool)")
     c.add_argument(
         "--poses",
@@ -129,6 +132,7 @@ def _options(args: argparse.Namespace):
         seed=args.seed,
         robot=args.robot,
         camera=args.camera,
+        which=args.which,
         tool=args.tool,
         poses=DEFAULT_VIEWS if args.poses is None else args.poses,
         poses_file=None if args.poses_file is None else Path(args.poses_file),

@@ -46,9 +46,14 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     if _is_profile(args.recipe):
         profile = check_profile(args.recipe)
         kinds = [t.kind for t in profile.tools]
+        cams = (
+            f"camera {profile.camera.mounting}"
+            if profile.camera is not None
+            else "cameras " + ", ".join(f"{c.name} ({c.mounting})" for c in profile.cameras)
+        )
         print(
             f"{args.recipe}: ok (cell profile {profile.name}: {len(kinds)} tools, "
-            f"{len(profile.pickup_zones)} pickup zones, camera {profile.camera.mounting}"
+            f"{len(profile.pickup_zones)} pickup zones, {cams}"
             f"{', bed' if profile.bed else ''}{', profiler' if profile.profiler else ''})"
         )
         return 0

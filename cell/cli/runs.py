@@ -43,9 +43,14 @@ def register(sub) -> None:
     r.add_argument(
         "--camera",
         metavar="CAMERA",
-        help="without --sim: realsense, realsense:SERIAL or a recording file (default: the cell profile's)",
+        help="without --sim: realsense, realsense:SERIAL or a recording file (default: the cell profile's); a cell "
+        "of several cameras: NAME=CAMERA[,NAME=CAMERA]",
     )
-    r.add_argument("--record", metavar="FILE.db3", help="also write every captured frame to this recording")
+    r.add_argument(
+        "--record",
+        metavar="FILE.db3",
+        help="also write every captured frame to this recording (a cell of several cameras: FILE.NAME.db3 each)",
+    )
     r.add_argument(
         "--extruder",
         metavar="DEVICE",

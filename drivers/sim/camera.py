@@ -64,9 +64,12 @@ class SimCamera(Lifecycle):
     serial = "SIM-D435-0001"
     device_kind = "camera"
 
-    def __init__(self, world: SimWorld, seed: int = 0, noise: DepthNoise | None = None) -> None:
+    def __init__(
+        self, world: SimWorld, seed: int = 0, noise: DepthNoise | None = None, mount: str | None = None
+    ) -> None:
         self.world = world
         self.seed = seed
+        self.mount = mount  # None: the world's first camera (T_flange_cam); else one of its cam_mounts
         self.noise = noise
         self.K, self.width, self.height = default_intrinsics()
         self.captures = 0
@@ -81,7 +84,7 @@ class SimCamera(Lifecycle):
         self._require()
         w = self.world
         self.captures += 1
-        T_base_cam = w.T_base_cam()
+        T_base_cam = w.T_base_cam(self.mount)
         seen = boxes_in_view(w.scene, self.K, self.width, self.height, T_base_cam)
         scene, hidden = missed_detection(w, w.scene, seen)
         key = (hidden, T_base_cam.tobytes(), self._in_view(scene, T_base_cam))
@@ -116,12 +119,14 @@ class SimInspectionCamera(Lifecycle):
         seed: int = 0,
         T_base_cam: np.ndarray | None = None,
         noise: DepthNoise | None = None,
+        mount: str | None = None,
     ) -> None:
         self.world, self.K, self.width, self.height = world, np.asarray(K, float), int(width), int(height)
         self.seed = seed
         self.fixed = None if T_base_cam is None else np.asarray(T_base_cam, float)
         self.noise = noise
         self.captures = 0
+        self.mount = mount  # None: the world's first camera (T_flange_cam); else one of its cam_mounts
 
     def _sees_a_part(self, T_base_cam: np.ndarray) -> bool:
         return textile_in_view(self.world, self.K, self.width, self.height, T_base_cam)
@@ -130,7 +135,7 @@ class SimInspectionCamera(Lifecycle):
         self._require()
         w = self.world
         self.captures += 1
-        T_base_cam = self.fixed if self.fixed is not None else w.T_base_cam()
+        T_base_cam = self.fixed if self.fixed is not None else w.T_base_cam(self.mount)
         seed = self.seed * 1_000_003 + self.captures
         if self._sees_a_part(T_base_cam):
             f = w.textile.render(
@@ -182,11 +187,21 @@ class SimBedCamera(Lifecycle):
     serial = "SIM-PRINT-CAM-0001"
     device_kind = "camera"
 
-    def __init__(self, world: SimWorld, bed: PrintBed, K: np.ndarray, width: int, height: int, seed: int = 0) -> None:
+    def __init__(
+        self,
+        world: SimWorld,
+        bed: PrintBed,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        seed: int = 0,
+        mount: str | None = None,
+    ) -> None:
         self.world, self.bed = world, bed
         self.K, self.width, self.height = np.asarray(K, float), int(width), int(height)
         self.seed = seed
         self.captures = 0
+        self.mount = mount  # None: the world's first camera (T_flange_cam); else one of its cam_mounts
 
     def _sees_chessboard(self, T_base_cam: np.ndarray) -> bool:
         board = self.world.scene.chessboard
@@ -202,7 +217,7 @@ class SimBedCamera(Lifecycle):
     def capture(self) -> Frame:
         self._require()
         self.captures += 1
-        T = self.world.T_base_cam()
+        T = self.world.T_base_cam(self.mount)
         rng = np.random.default_rng([self.seed, self.captures])
         if self._sees_chessboard(T):
             r = Renderer(self.world.scene).render(
@@ -297,12 +312,14 @@ class SimCellCamera(Lifecycle):
         seed: int = 0,
         T_base_cam: np.ndarray | None = None,
         noise: DepthNoise | None = None,
+        mount: str | None = None,
     ) -> None:
         self.world, self.K, self.width, self.height = world, np.asarray(K, float), int(width), int(height)
         self.seed = seed
         self.fixed = None if T_base_cam is None else np.asarray(T_base_cam, float)
         self.noise = noise
         self.captures = 0
+        self.mount = mount  # None: the world's first camera (T_flange_cam); else one of its cam_mounts
         self._noise_renderer = Renderer(Scene())  # only its apply_noise is used
         self._cache: tuple | None = None  # (key, the scene's depth, colour, ids and faces over the image)
 
@@ -310,7 +327,7 @@ class SimCellCamera(Lifecycle):
         self._require()
         w = self.world
         self.captures += 1
-        T = self.fixed if self.fixed is not None else w.T_base_cam()
+        T = self.fixed if self.fixed is not None else w.T_base_cam(self.mount)
         noise = self.noise if self.noise is not None else DepthNoise()
         seen = boxes_in_view(w.scene, self.K, self.width, self.height, T)
         scene, hidden = missed_detection(w, w.scene, seen)

@@ -86,6 +86,20 @@ def mounting_error(seed: int) -> np.ndarray:
     return pose_from_xyzrpy([*t, *r])
 
 
+def _real_mounting(c, tools: dict[str, SimTool], seed: int, i: int) -> np.ndarray:
+    """Where the profile's camera ``c`` (the ``i``-th) really is on the flange: its nominal mounting off by a
+    seeded error (the first camera's as it always was, each other its own); identity for a fixed camera (not on
+    the robot: the sim camera renders from the profile's T_base_cam)."""
+    if c.mounting == "fixed":
+        return np.eye(4)
+    if c.T_tcp_cam is None:
+        raise ValueError(
+            f"the simulated cell needs camera {c.name!r}'s T_tcp_cam (the nominal mounting) in the cell profile"
+        )
+    error = mounting_error(seed if i == 0 else seed * 101 + 7919 * i)
+    return np.asarray(tools[c.tool].T_flange_tcp @ pose_from_xyzrpy(c.T_tcp_cam) @ error, float)
+
+
 def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
     """The simulated world of a recipe's cell, laid out for all its tasks (``seed``: layout, mounting error,
     noise); a layout that cannot be made (a material larger than its zone, a zone over the bed) raises
@@ -95,13 +109,8 @@ def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
         t.name: SimTool(t.name, pose_from_xyzrpy(t.tcp), [tuple(c) for c in t.cups_mm], t.vacuum_output, t.vacuum_input)
         for t in p.tools
     }
-    if p.camera.mounting == "fixed":
-        T_flange_cam = np.eye(4)  # not on the robot: the sim camera renders from the profile's T_base_cam
-    else:
-        if p.camera.T_tcp_cam is None:
-            raise ValueError("the simulated cell needs camera.T_tcp_cam (the nominal mounting) in the cell profile")
-        cam_tool = tools[p.camera.tool]
-        T_flange_cam = cam_tool.T_flange_tcp @ pose_from_xyzrpy(p.camera.T_tcp_cam) @ mounting_error(seed)
+    mounts = {c.name: _real_mounting(c, tools, seed, i) for i, c in enumerate(p.cameras)}
+    T_flange_cam = mounts.pop(p.cameras[0].name)
     board = Chessboard(tuple(p.chessboard.pattern), p.chessboard.square_mm, pose_from_xyzrpy(p.chessboard.pose))
     bed = None
     if p.bed is not None:  # a printing cell: the bed, with leftover strands of earlier prints
@@ -114,10 +123,11 @@ def build_sim(loaded: LoadedRecipe, seed: int, faults: FaultPlan) -> SimWorld:
     world = SimWorld(
         scene=Scene(boxes=boxes, chessboard=board, table_z=table_z),
         tools=tools,
-        T_flange_cam=np.asarray(T_flange_cam, float),
+        T_flange_cam=T_flange_cam,
         T_base_flange=pose_from_xyzrpy(p.poses.home) @ invert(first.T_flange_tcp),
         active_tool=first.name,
         faults=faults,
+        cam_mounts=mounts,
     )
     world.bed = bed
     _lay_inspections(world, loaded, seed)
@@ -253,7 +263,7 @@ def build_calibration_sim(
     ValueError
         A fixed camera, a tool the profile does not have, or no nominal mounting.
     """
-    cam = profile.camera
+    cam = profile.cameras[0]  # cell calibrate narrows a profile of several cameras to the one calibrated
     if cam.mounting == "fixed" or cam.tool is None:
         raise ValueError("a fixed camera is not calibrated on the robot: the calibration sim needs an eye-in-hand one")
     names = [t.name for t in profile.tools]

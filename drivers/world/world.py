@@ -109,7 +109,7 @@ class SimWorld:
 
     scene: Scene
     tools: dict[str, SimTool]
-    T_flange_cam: np.ndarray  # the camera's real mounting on the flange
+    T_flange_cam: np.ndarray  # the camera's real mounting on the flange (a cell of several: its first camera's)
     T_base_flange: np.ndarray
     active_tool: str
     attached: int | None = None  # index into scene.boxes
@@ -124,6 +124,8 @@ class SimWorld:
     bed: PrintBed | None = None  # a printing cell's bed, and what has been printed on it
     textile: TextileScene | None = None  # an inspection cell's draped parts
     tapes: list[SimTape] = field(default_factory=list)  # laid tapes a profiler scans
+    #: the real mountings on the flange of the cell's other cameras, by name (a fixed one: identity)
+    cam_mounts: dict[str, np.ndarray] = field(default_factory=dict)
 
     # -- queries ----------------------------------------------------------------------------------
     @property
@@ -137,8 +139,9 @@ class SimWorld:
     def T_base_tcp(self) -> np.ndarray:
         return self.T_base_flange @ self.tool().T_flange_tcp
 
-    def T_base_cam(self) -> np.ndarray:
-        return self.T_base_flange @ self.T_flange_cam
+    def T_base_cam(self, camera: str | None = None) -> np.ndarray:
+        """Where a camera on the flange is: the first (``camera`` None) or the one of ``cam_mounts`` named."""
+        return self.T_base_flange @ (self.T_flange_cam if camera is None else self.cam_mounts[camera])
 
     def parts(self) -> list[int]:
         """Indices of the boxes that are parts (not fixtures)."""
@@ -352,6 +355,7 @@ class SimWorld:
             "bed": None if self.bed is None else self.bed.to_json(),
             "textile": None if self.textile is None else self.textile.to_json(),
             "tapes": [t.to_json() for t in self.tapes],
+            "cam_mounts": {n: T.tolist() for n, T in self.cam_mounts.items()},
         }
 
     @classmethod
@@ -389,6 +393,7 @@ class SimWorld:
             bed=None if d.get("bed") is None else PrintBed.from_json(d["bed"]),
             textile=None if d.get("textile") is None else TextileScene.from_json(d["textile"]),
             tapes=[SimTape.from_json(t) for t in d.get("tapes", [])],
+            cam_mounts={n: np.array(T) for n, T in d.get("cam_mounts", {}).items()},
         )
 
 

@@ -217,8 +217,8 @@ def test_a_poses_file_is_yaml_or_csv_of_tcp_poses_and_a_bad_one_is_named(tmp_pat
 @pytest.mark.parametrize(
     ("changes", "args", "status", "words"),
     [
-        ({"camera": None}, [], 2, "camera: Field required"),
         ({"chessboard": None}, [], 2, "chessboard: Field required"),
+        ({"camera": None}, [], 2, "the cell has no camera: give camera: (one) or cameras:"),
         ({}, ["--poses", "2"], 2, "--poses 2: a hand-eye calibration takes 4 to 60 views"),
         ({"robot.reach_mm": 1000}, [], 2, "home with tool 'cladding_tool': the flange at"),
         ({"workspace.min": [60, -1500, 0]}, [], 2, "leaves the workspace (x = "),
@@ -442,6 +442,7 @@ def _run_in_the_found_world(recipe: Path, truth: dict, runs: Path, file: bool) -
     if not file:
         cam = loaded.profile.camera
         loaded.profile.camera = cam.model_copy(update={"calibration": None, "T_tcp_cam": tuple(truth["T_tcp_cam"])})
+        loaded.profile.cameras = [loaded.profile.camera]
         loaded.profile.chessboard = loaded.profile.chessboard.model_copy(update={"pose": tuple(truth["board_pose"])})
     with stop_signals() as stops:
         devices = build_devices(loaded, RobotURL("sim"), world, 4, 1.0)

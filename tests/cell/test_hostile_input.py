@@ -742,7 +742,18 @@ RESUME_CASES = {
     "progress unknown tool": ("checkpoint", (("progress", "active_tool"), "hammer")),
     "progress placements garbage": ("checkpoint", (("progress", "placements"), [{"task": 0}])),
     "progress unknown key": ("checkpoint", (("progress", "colour"), "red")),
-    "progress pose not rigid": ("checkpoint", (("progress", "T_flange_cam"), [[2, 0, 0, 0]] * 4)),
+    "progress pose not rigid": (
+        "checkpoint",
+        (("progress", "calibrations"), {"camera": {"T_flange_cam": [[2, 0, 0, 0]] * 4, "picks": 0, "task": 0}}),
+    ),
+    "progress calibration of no camera": (
+        "checkpoint",
+        (("progress", "calibrations"), {"lens": {"T_flange_cam": np.eye(4).tolist(), "picks": 0, "task": 0}}),
+    ),
+    "progress pose not rigid (a checkpoint of before cameras:)": (
+        "checkpoint",
+        (("progress", "T_flange_cam"), [[2, 0, 0, 0]] * 4),
+    ),
     "no state": ("checkpoint", (("state",), _DELETE)),
     "world missing": ("checkpoint", (("world",), _DELETE)),
     "world a list": ("checkpoint", (("world",), [])),

@@ -16,6 +16,7 @@ from cell.machine import (
     mermaid,
 )
 from states import home
+from states.context import CameraCalibration
 from states.guards import calibration_due, task_is_pick_and_place
 from states.triggers import Trigger
 
@@ -118,8 +119,8 @@ def test_a_routine_may_return_the_plain_value_of_a_trigger(tmp_path):
 def test_a_trigger_none_of_whose_guards_hold_ends_in_fault(tmp_path):
     no_pick_from_home = [r for r in TRANSITIONS if not (r.source == "Home" and r.dest == "Pick")]
     ctx, world, store = sim_cell(tmp_path)
-    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
-    ctx.progress.calibrated_task = 0  # calibrated: the pick and place task goes to Pick, which is gone
+    # calibrated: the pick and place task goes to Pick, which is gone
+    ctx.progress.calibrations["camera"] = CameraCalibration(world.T_flange_cam.tolist(), picks=0, task=0)
     assert not calibration_due(ctx) and task_is_pick_and_place(ctx)
     assert CellMachine(ctx, store.transition, transitions=no_pick_from_home).run() == "Fault"
     (reason,) = ctx.progress.faults

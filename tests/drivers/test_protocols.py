@@ -84,7 +84,7 @@ def _air_extruder(c: Cells) -> AirExtruder:
 
 
 def _recording(c: Cells) -> RecordingCamera:
-    return RecordingCamera(c.drivers("print").camera, RecordingWriter(c.tmp / "frames.db3"))
+    return RecordingCamera(c.drivers("print").cameras["camera"], RecordingWriter(c.tmp / "frames.db3"))
 
 
 CASES = [
@@ -93,9 +93,9 @@ CASES = [
     Case(AirRobot, Robot, _air_robot),
     Case(ABBRobot, Robot, real=lambda: ABBRobot("127.0.0.1", 1, logger_port=None)),
     Case(URRobot, Robot, real=lambda: URRobot("127.0.0.1")),
-    Case(SimCamera, Camera, lambda c: c.drivers("panel").camera),
-    Case(SimInspectionCamera, Camera, lambda c: c.drivers("preform").camera),
-    Case(SimBedCamera, Camera, lambda c: c.drivers("print").camera),
+    Case(SimCamera, Camera, lambda c: c.drivers("panel").cameras["camera"]),
+    Case(SimInspectionCamera, Camera, lambda c: c.drivers("preform").cameras["camera"]),
+    Case(SimBedCamera, Camera, lambda c: c.drivers("print").cameras["camera"]),
     Case(RealSenseCamera, Camera, real=lambda: RealSenseCamera()),
     Case(RecordingCamera, Camera, _recording),
     Case(SimExtruder, Extruder, lambda c: c.drivers("print").extruder),

@@ -72,10 +72,11 @@ def test_the_mixed_world_has_parts_a_bed_and_a_tape_each_on_its_own_surface():
     (tape,) = world.tapes
     assert np.allclose(tape.path[:, :2], [[650, 250], [1000, 250]]) and tape.width_mm == 25.4
     drivers = sim_drivers(world, loaded, seed=1)
-    assert isinstance(drivers.camera, SimCellCamera)
+    (camera,) = drivers.cameras.values()
+    assert isinstance(camera, SimCellCamera)
     assert drivers.extruder is not None and drivers.profiler is not None and drivers.pose_stream is not None
-    assert (drivers.camera.width, drivers.camera.height) == (1280, 720)
-    assert np.allclose(drivers.camera.K, default_intrinsics()[0])
+    assert (camera.width, camera.height) == (1280, 720)
+    assert np.allclose(camera.K, default_intrinsics()[0])
 
 
 def test_the_cell_camera_sees_depth_on_a_part_and_on_the_bed_and_the_bed_where_it_is():

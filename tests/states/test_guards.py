@@ -63,7 +63,7 @@ def test_calibration_due_as_the_recipe_says(tmp_path):
     ctx.progress.placements.append(Placement(task=1, target=0, material="cladding_long", planned=[0.0] * 6))
     assert calibration_due(ctx)  # before every pick
     ctx.recipe.calibration.every = "never"
-    ctx.progress.T_flange_cam = None
+    ctx.progress.calibrations.clear()
     assert not calibration_due(ctx)
 
 
@@ -71,7 +71,7 @@ def test_calibration_due_as_the_recipe_says(tmp_path):
 def test_no_calibration_for_a_fixed_camera_nor_a_tape_scan(tmp_path, recipe):
     ctx, _, _ = sim_cell(tmp_path, recipe=recipe)
     ctx.recipe.calibration.every = "pick"
-    assert ctx.progress.T_flange_cam is None
+    assert ctx.progress.calibrations == {}
     assert not calibration_due(ctx)
 
 

@@ -9,7 +9,7 @@ from helpers import events, sim_cell
 
 from drivers.world.render import DepthNoise
 from states import inspect_placement, place
-from states.context import Placement, RoutineError
+from states.context import CameraCalibration, Placement, RoutineError
 from states.targets import commit_row
 from states.triggers import Trigger
 from vision.poses import pose_from_xyzrpy, pose_to_xyzrpy
@@ -19,7 +19,8 @@ RECIPE = "tests/data/wall_tight_joints.yaml"
 
 def _cell(tmp_path, task: int = 0):
     ctx, world, store = sim_cell(tmp_path, recipe=RECIPE)
-    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()  # calibrated: the camera's real mounting
+    # calibrated: the camera's real mounting
+    ctx.progress.calibrations["camera"] = CameraCalibration(world.T_flange_cam.tolist(), picks=0, task=task)
     ctx.progress.task = task
     return ctx, world, store
 

@@ -5,7 +5,7 @@ import pytest
 from helpers import events, sim_cell
 
 from states import calibrate, change_tool, guards, home, pick, place, verify
-from states.context import Placement, RoutineError
+from states.context import CameraCalibration, Placement, RoutineError
 from states.triggers import Trigger
 from vision.errors import CalibrationError
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
@@ -134,8 +134,7 @@ def test_a_place_the_robot_refuses_names_the_task_and_target_and_keeps_the_part_
 def test_tool_change_swaps_tool_and_tcp(tmp_path):
     ctx, world, _ = sim_cell(tmp_path)
     ctx.progress.task = 1
-    ctx.progress.T_flange_cam = world.T_flange_cam.tolist()
-    ctx.progress.calibrated_task = 1
+    ctx.progress.calibrations["camera"] = CameraCalibration(world.T_flange_cam.tolist(), picks=0, task=1)
     assert change_tool.run(ctx) is Trigger.TOOL_CHANGED
     assert world.active_tool == "cladding_tool" == ctx.progress.active_tool
     T_tcp_cam_true = invert(world.tool().T_flange_tcp) @ world.T_flange_cam
@@ -148,7 +147,7 @@ def test_calibration_against_a_board_that_is_not_where_the_profile_says_is_refus
     ctx.profile.chessboard.pose = (x + 40.0, y, z, r, p, yaw)  # the board was moved 40 mm
     with pytest.raises(CalibrationError, match="from its nominal mounting"):
         calibrate.run(ctx)
-    assert ctx.progress.T_flange_cam is None
+    assert ctx.progress.calibrations == {}
 
 
 def test_the_profile_can_point_to_a_calibration_file_for_this_camera_only(tmp_path):
