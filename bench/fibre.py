@@ -1,14 +1,28 @@
-"""Fibre orientation per surface element on rendered textile textures, as JSON: the angle error and the number
-of fibre systems on elements ranked good, against the sim's known orientation field, for each weave on flat,
-tilted (20 and 40 degrees), draped (a dome with shear) and curved parts; and the time to evaluate one
-1920 x 1080 frame of about 2000 elements (median of 5, one core).
+"""Fibre orientation per surface element on rendered textile textures, as JSON lines.
 
-The sim (``drivers/world/textile.py``) renders D435-like frames: depth noise growing with distance, lens blur
-0.7 px, colour noise. The textile must be resolved: about 10 pixels a yarn (6 yarns/cm at 1920 x 1080 from
-about 220 mm, 3 yarns/cm at 1280 x 720 from 300 mm); the timing frame, from 420 mm, has 5 pixels a yarn and
-its accuracy is reported too.
+Two parts, each method (``lattice``, the default, and ``hog``, the paper's histogram of gradient
+orientations) on the same frames:
 
-Usage: ``.venv/bin/python bench/fibre.py [quick]`` (quick: fewer cases).
+- **families**: the broad randomised textile family of :func:`drivers.world.textile.random_textile` (UD with
+  binder threads, NCF with tricot stitching, plain, 2/2 and 3/1 twill, 5- and 8-harness satin, triaxial;
+  3-10 yarns/cm, profiles, gaps, float boundaries, per-system sheen, streaks, crimp, carbon, glass, aramid,
+  blur, noise, JPEG, lighting gradients) on a flat panel tilted up to 30 degrees, rendered at 5, 7, 9 and 12
+  pixels a yarn (640 x 480 frames, the lens chosen for the resolution, 300 mm away). One JSON line per
+  family and resolution, for the tuning seeds and, separately, the held-out set
+  (:data:`~drivers.world.textile.HELD_OUT_SEEDS` of every family, every seed of
+  :data:`~drivers.world.textile.HELD_OUT_FAMILIES`), which no parameter was tuned on: on elements ranked
+  good, the mean angle error (over elements with the right number of systems), the fraction with the right
+  number of systems, and coverage (the fraction of the good elements read at all);
+- **project**: the project's own textiles (``flat_panel`` etc., D435-like frames) on flat, tilted, draped and
+  curved parts, as before; and the time to evaluate one 1920 x 1080 frame of about 2000 elements (median of
+  5, one core), with its accuracy at 5 px a yarn.
+
+The last line is the summary, with the targets (issue 17): held-out mean error <= 1 deg and systems right
+>= 98 % for every family except satin (>= 90 %, angles <= 1 deg) at every resolution, coverage >= 50 %, and
+<= 0.5 s for the 2000-element frame.
+
+Usage: ``.venv/bin/python bench/fibre.py [quick] [families] [project] [timing]`` (quick: fewer seeds and
+cases; the parts named, default all three).
 """
 
 from __future__ import annotations
@@ -21,12 +35,33 @@ from _common import np  # first: it limits numpy and OpenCV to one thread
 
 from drivers.world.truth import fibre_truth
 from drivers.world.render import DepthNoise
-from drivers.world.textile import curved_panel, draped_dome, flat_panel
+from drivers.world.textile import (
+    FAMILIES,
+    HELD_OUT_FAMILIES,
+    HELD_OUT_SEEDS,
+    TextilePart,
+    TextileScene,
+    curved_panel,
+    degrade,
+    draped_dome,
+    flat_panel,
+    random_textile,
+)
 from vision.camera import intrinsics
+from vision.fibre import METHODS
 from vision.fibre_map import inspect_fibre
 from vision.poses import pose_from_xyzrpy
 
-TARGETS = {"angle_error_deg_mean": 1.0, "systems_right_fraction": 0.98, "seconds_per_frame_of_2000": 0.5}
+TARGETS = {
+    "angle_error_deg_mean": 1.0,
+    "systems_right_fraction": 0.98,
+    "systems_right_fraction_satin": 0.90,
+    "coverage": 0.5,
+    "seconds_per_frame_of_2000": 0.5,
+}
+RESOLUTIONS = (5.0, 7.0, 9.0, 12.0)  # pixels a yarn
+TUNING = range(0, 3)  # the tuning seeds the benchmark shows (of the families not held out)
+HELD_OUT = HELD_OUT_SEEDS[:3]
 CAMERAS = {"1920x1080": (1920, 1080, 1364.0), "1280x720": (1280, 720, 909.0)}
 
 
@@ -52,12 +87,73 @@ def score(scene, result) -> dict:
 def case(name, scene, camera, T_base_cam, seed=0) -> dict:
     K, w, h = _camera(camera)
     frame = scene.render(T_base_cam, K, w, h, noise=DepthNoise(), rng=seed)
-    t0 = time.perf_counter()
-    result = inspect_fibre([frame], _space(scene))
-    seconds = time.perf_counter() - t0
-    s = score(scene, result)
-    s.update(case=name, camera=camera, seconds=round(seconds, 3))
-    return s
+    out = {"case": name, "camera": camera}
+    for method in METHODS:
+        t0 = time.perf_counter()
+        result = inspect_fibre([frame], _space(scene), method=method)
+        seconds = time.perf_counter() - t0
+        s = score(scene, result)
+        s["seconds"] = round(seconds, 3)
+        out[method] = s
+    return out
+
+
+def family_frame(family: str, seed: int, px_per_yarn: float):
+    """A frame of a random textile of ``family`` (seed ``seed``) on a flat 300 x 300 mm panel tilted up to 30
+    degrees about a random axis, 300 mm below a camera whose lens gives ``px_per_yarn`` on the panel."""
+    spec, imaging = random_textile(family, seed)
+    rng = np.random.default_rng([seed, int(px_per_yarn * 10), 17])
+    tilt, axis = rng.uniform(0.0, 30.0), rng.uniform(0.0, 2.0 * np.pi)
+    pose = pose_from_xyzrpy([500.0, 0.0, 60.0, tilt * np.cos(axis), tilt * np.sin(axis), 0.0])
+    scene = TextileScene([TextilePart("flat", pose, (300.0, 300.0), spec)])
+    pitch_mm = 10.0 / spec.yarns_per_cm
+    f = px_per_yarn * 300.0 / pitch_mm
+    K = intrinsics(f, f, 319.5, 239.5)
+    T = pose_from_xyzrpy([500.0, 0.0, 360.0, 180.0, 0.0, float(rng.uniform(-180.0, 180.0))])
+    frame = scene.render(T, K, 640, 480, noise=imaging.noise(), rng=seed, light=imaging.light)
+    return scene, degrade(frame, imaging)
+
+
+def family_runs(seeds, families=FAMILIES, resolutions=RESOLUTIONS) -> list[dict]:
+    """Every family at every resolution over ``seeds``: one record each, per method."""
+    out = []
+    for family in families:
+        for ppy in resolutions:
+            rec = {"family": family, "px_per_yarn": ppy, "frames": len(seeds)}
+            pooled = {m: {"errors": [], "right": 0, "scored": 0, "good": 0, "read": 0} for m in METHODS}
+            for seed in seeds:
+                scene, frame = family_frame(family, seed, ppy)
+                for m in METHODS:
+                    result = inspect_fibre([frame], _space(scene), method=m)
+                    s = fibre_truth(scene, result, with_errors=True)
+                    good = [r for r in result.results if r.rank == "good"]
+                    p = pooled[m]
+                    p["errors"] += s["errors"]
+                    p["right"] += s["systems_right"]
+                    p["scored"] += s["scored"]
+                    p["good"] += len(good)
+                    p["read"] += sum(r.n_systems > 0 for r in good)
+            for m, p in pooled.items():
+                rec[m] = {
+                    "good": p["good"],
+                    "angle_error_deg_mean": round(float(np.mean(p["errors"])), 3) if p["errors"] else None,
+                    "systems_right_fraction": round(p["right"] / p["scored"], 4) if p["scored"] else None,
+                    "coverage": round(p["read"] / p["good"], 4) if p["good"] else None,
+                }
+            out.append(rec)
+    return out
+
+
+def _met(rec: dict) -> bool:
+    """Whether a family's record meets the targets (the lattice method)."""
+    r = rec["lattice"]
+    need = TARGETS["systems_right_fraction_satin" if rec["family"].startswith("satin") else "systems_right_fraction"]
+    return (
+        r["angle_error_deg_mean"] is not None
+        and r["angle_error_deg_mean"] <= TARGETS["angle_error_deg_mean"]
+        and (r["systems_right_fraction"] or 0.0) >= need
+        and (r["coverage"] or 0.0) >= TARGETS["coverage"]
+    )
 
 
 def cases(quick: bool) -> list[tuple]:
@@ -117,43 +213,81 @@ def timing(repeats: int = 5) -> dict:
     scene = flat_panel("twill", 20.0, size_mm=(700.0, 500.0))
     K, w, h = _camera("1920x1080")
     frame = scene.render(pose_from_xyzrpy([500, 0, 425, 180, 0, 0]), K, w, h, noise=DepthNoise(), rng=0)
-    times, result = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = inspect_fibre([frame], _space(scene))
-        times.append(time.perf_counter() - t0)
-    s = score(scene, result)
-    s.pop("_errors")
+    out = {"camera": "1920x1080"}
+    for method in METHODS:
+        times, result = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            result = inspect_fibre([frame], _space(scene), method=method)
+            times.append(time.perf_counter() - t0)
+        s = score(scene, result)
+        s.pop("_errors")
+        out[method] = {
+            "evaluated": len(result.evaluated),
+            "seconds_median": round(float(np.median(times)), 3),
+            "seconds": [round(t, 3) for t in times],
+            "accuracy_at_5_px_a_yarn": s,
+        }
+    return out
+
+
+def _pool(runs: list[dict], method: str) -> dict:
+    errors = [e for r in runs for e in r[method]["_errors"]]
+    right = sum(r[method]["systems_right"] for r in runs)
+    scored = sum(r[method]["scored"] for r in runs)
     return {
-        "camera": "1920x1080",
-        "evaluated": len(result.evaluated),
-        "seconds_median": round(float(np.median(times)), 3),
-        "seconds": [round(t, 3) for t in times],
-        "accuracy_at_5_px_a_yarn": s,
+        "angle_error_deg_mean": round(float(np.mean(errors)), 3) if errors else None,
+        "angle_error_deg_p95": round(float(np.percentile(errors, 95)), 3) if errors else None,
+        "systems_right_fraction": round(right / scored, 4) if scored else None,
     }
 
 
-def main(quick: bool = False) -> dict:
-    runs = [case(*c) for c in cases(quick)]
-    errors = [e for r in runs for e in r.pop("_errors")]
-    right = sum(r["systems_right"] for r in runs)
-    scored = sum(r["scored"] for r in runs)
-    t = timing()
-    summary = {
-        "good_elements": sum(r["good"] for r in runs),
-        "angle_error_deg_mean": round(float(np.mean(errors)), 3),
-        "angle_error_deg_p95": round(float(np.percentile(errors, 95)), 3),
-        "systems_right_fraction": round(right / scored, 4),
-        "worst_case_mean_deg": max(r["angle_error_deg"]["mean"] for r in runs if r["angle_error_deg"]),
-        "seconds_per_frame_of_2000": t["seconds_median"],
-    }
-    met = {
-        "angle_error": summary["angle_error_deg_mean"] <= TARGETS["angle_error_deg_mean"],
-        "systems": summary["systems_right_fraction"] >= TARGETS["systems_right_fraction"],
-        "time": summary["seconds_per_frame_of_2000"] <= TARGETS["seconds_per_frame_of_2000"],
-    }
-    return {"benchmark": "fibre", "cases": runs, "timing": t, "summary": summary, "targets": TARGETS, "met": met}
+def main(quick: bool = False, parts: tuple[str, ...] = ("families", "project", "timing")) -> dict:
+    summary: dict = {"benchmark": "fibre", "targets": TARGETS}
+    if "families" in parts:
+        tuning = [f for f in FAMILIES if f not in HELD_OUT_FAMILIES]
+        for label, seeds, families in (
+            ("tuning", TUNING[:1] if quick else TUNING, tuning),
+            ("held_out", HELD_OUT[:1] if quick else HELD_OUT, FAMILIES),
+        ):
+            recs = family_runs(list(seeds), families)
+            for rec in recs:
+                print(json.dumps({"part": f"families/{label}", **rec, "met": _met(rec)}), flush=True)
+            summary[label] = {
+                "records": len(recs),
+                "met": sum(_met(r) for r in recs),
+                "failed": [f"{r['family']}@{r['px_per_yarn']:g}" for r in recs if not _met(r)],
+                **{
+                    m: {
+                        "angle_error_deg_mean": round(
+                            float(
+                                np.mean([r[m]["angle_error_deg_mean"] for r in recs if r[m]["angle_error_deg_mean"]])
+                            ),
+                            3,
+                        ),
+                        "systems_right_fraction_mean": round(
+                            float(np.mean([r[m]["systems_right_fraction"] or 0.0 for r in recs])), 4
+                        ),
+                    }
+                    for m in METHODS
+                },
+            }
+    if "project" in parts:
+        runs = [case(*c) for c in cases(quick)]
+        summary["project"] = {m: _pool(runs, m) for m in METHODS}
+        for r in runs:
+            for m in METHODS:
+                r[m].pop("_errors")
+            print(json.dumps({"part": "project", **r}), flush=True)
+    if "timing" in parts:
+        t = timing(3 if quick else 5)
+        print(json.dumps({"part": "timing", **t}), flush=True)
+        summary["seconds_per_frame_of_2000"] = {m: t[m]["seconds_median"] for m in METHODS}
+        summary["met_time"] = t["lattice"]["seconds_median"] <= TARGETS["seconds_per_frame_of_2000"]
+    return summary
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(quick="quick" in sys.argv[1:])))
+    args = sys.argv[1:]
+    chosen = tuple(a for a in args if a in ("families", "project", "timing")) or ("families", "project", "timing")
+    print(json.dumps({"part": "summary", **main(quick="quick" in args, parts=chosen)}))

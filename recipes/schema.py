@@ -535,14 +535,15 @@ class SpaceSpec(_Box):
     """A box in the base frame: the space of interest (the part, not its mounting or the table)."""
 
 
-WEAVE_SYSTEMS = {"ud": 1, "plain": 2, "twill": 2, "triaxial": 3}
+WEAVE_SYSTEMS = {"ud": 1, "ncf": 2, "plain": 2, "twill": 2, "twill31": 2, "satin5": 2, "satin8": 2, "triaxial": 3}
 
 
 class TextileSpec(_Strict):
     """The reinforcement textile on the part."""
 
-    weave: Literal["ud", "plain", "twill", "triaxial"] = Field(
-        description="ud (unidirectional, 1 fibre system), plain or twill (woven, 2), triaxial (braid, 3)"
+    weave: Literal["ud", "ncf", "plain", "twill", "twill31", "satin5", "satin8", "triaxial"] = Field(
+        description="ud (unidirectional, 1 fibre system); ncf (biaxial non-crimp fabric), plain, twill (2/2), "
+        "twill31 (3/1), satin5 or satin8 (5- and 8-harness satin): 2; triaxial (braid, 3)"
     )
     yarns_per_cm: PositiveFloat = Field(6.0, description="Yarns a centimetre (the paper's twill prepreg: 6)")
 

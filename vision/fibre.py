@@ -1,12 +1,32 @@
-"""Fibre orientation from image texture: histograms of oriented gradients (after the composite digital twin paper).
+"""Fibre orientation from image texture: the weave's lattice (default) and the paper's histogram of oriented
+gradients (the baseline, ``hog``).
 
-A yarn's edges run along the yarn, so the image gradients across a patch of textile point *across* the
-fibres: the peaks of a histogram of gradient orientations, weighted by magnitude, give the fibre systems,
-each 90 degrees from its peak; their number is the number of fibre systems (1 unidirectional, 2 woven,
-3 triaxial). OpenCV 5 has no HOGDescriptor: the histogram is computed here from Scharr gradients.
+**The histogram (``hog``, after the composite digital twin paper).** A yarn's edges run along the yarn, so
+the image gradients across a patch of textile point *across* the fibres: the peaks of a histogram of
+gradient orientations, weighted by magnitude, give the fibre systems, each 90 degrees from its peak; their
+number is the number of fibre systems (1 unidirectional, 2 woven, 3 triaxial). OpenCV 5 has no
+HOGDescriptor: the histogram is computed here from Scharr gradients. Each peak is refined well below the bin
+width with the structure tensor of the pixels that voted for it (the dominant orientation of their
+gradients, a closed form), so the result does not depend on the bins.
 
-Each peak is refined well below the bin width with the structure tensor of the pixels that voted for it
-(the dominant orientation of their gradients, a closed form), so the result does not depend on the bins.
+**The lattice (:func:`lattice_directions_stack`).** The histogram alone takes float boundaries, a twill's
+diagonal, a satin's binding points, the diagonals of a checkerboard of floats and stitching threads for
+fibre systems. A woven pattern is a function of its yarns' indices, so its power spectrum lies on a
+lattice; along the normal of a fibre system that lattice holds only the yarn frequency (1 / spacing) and
+its harmonics, while the floats' coarser patterns lie off those lines or below the yarn frequency. So:
+
+1. the histogram's peaks (low thresholds: up to 6) are the candidate systems;
+2. the power spectrum of each element's window (1.5 elements, Hann-windowed, zero-padded) is read along
+   each candidate's normal; the view's yarn frequency is a vote of the candidates' fundamentals, weighted
+   by the gradients behind them, and each patch's is its strongest candidate's near that;
+3. a candidate is a system when its line has its peak in the band about the yarn frequency and stays
+   clean below it (``PEAKNESS``); the second system of a weave is the strongest other clean line at least
+   ``MIN_WOVEN_DEG`` from the first, searched also about 90 degrees from it in the spectrum (a satin's
+   faint second system), down to ``MIN_POWER`` of the first (with a lower confidence); three strong
+   candidates 40-80 degrees apart, each with its peak in the band, are a braid (its cyclic interlacing puts
+   peaks at a third of the yarn frequency on its lines);
+4. the angles are the histogram's structure-tensor refinement about the chosen directions; each result
+   carries the yarn spacing found. Where the lattice shows nothing clean, the histogram's reading stands.
 
 Angles are in degrees in (-90, 90], counter-clockwise from the patch's x axis (image columns) towards
 its -y axis (image rows up), i.e. as seen with y up; this module works on rectified patches, whose axes
@@ -19,7 +39,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import convolve1d, minimum_filter1d
+import scipy.fft
+from scipy.ndimage import convolve1d, map_coordinates, minimum_filter1d
 
 from vision.errors import VisionError
 
@@ -40,6 +61,7 @@ class FibreResult:
     angles_deg: tuple[float, ...]
     confidence: float
     peaks: tuple[float, ...] = ()  # the peaks' heights, as fractions of the histogram's mass
+    spacing_px: float | None = None  # the yarn spacing the lattice method found (pixels of the patch)
 
 
 def _wrap90(a: np.ndarray | float) -> np.ndarray | float:
@@ -287,3 +309,270 @@ def fibre_directions_stack(
     gx = gx.reshape(e, h, w)[:, margin:-margin, margin:-margin]
     gy = gy.reshape(e, h, w)[:, margin:-margin, margin:-margin]
     return _analyse(gx, gy, None, max_systems, min_fraction, min_separation_deg, min_contrast, refine_window_deg)
+
+
+# ------------------------------------------------------------------------------- the lattice method
+#: The methods :func:`fibre_directions_stack` knows: the weave's lattice (default) and the paper's histogram.
+METHODS = ("lattice", "hog")
+#: A system's spectral peak lies within this factor of the patch's yarn frequency.
+BAND = (0.88, 1.14)
+#: Along a system's normal the spectrum holds only the yarn frequency and its harmonics: below the yarn
+#: frequency (over ``_BELOW`` of it) the line's power must stay under its peak's over ``PEAKNESS``.
+PEAKNESS = 2.0
+_BELOW = (0.3, 0.75)
+#: A second (third) system must hold at least this fraction of the strongest one's peak power.
+MIN_POWER = (0.006, 0.05)
+#: ... and stand this many times above the band's median power over 12 directions 15 degrees apart.
+ABOVE_FLOOR = 1.5
+#: The two systems of a woven or stitched fabric are at least this far apart (90 less the largest shear).
+MIN_WOVEN_DEG = 65.0
+_RADII = 32  # samples along a line of the spectrum
+_HYPOTHESES = np.arange(-12.0, 12.1, 2.0)  # offsets (deg) searched about 90 and +-60 degrees from the first system
+_CHUNK = 1024  # patches a batch (bounds the memory of the spectra)
+
+
+def _spectra(tiles: np.ndarray) -> tuple[np.ndarray, int]:
+    """The power spectra (E, n, n // 2 + 1) of Hann-windowed, mean-free patches (E, S, S), zero-padded to
+    ``n`` (about 1.5 S), with the zero row frequency moved to row ``n // 2``; each normalised to sum 1."""
+    s = tiles.shape[1]
+    w = np.hanning(s + 2)[1:-1].astype(np.float32)
+    t = tiles.astype(np.float32) - tiles.mean(axis=(1, 2), keepdims=True, dtype=np.float32)
+    t *= np.outer(w, w)[None]
+    n = scipy.fft.next_fast_len(int(1.5 * s), real=True)
+    f = scipy.fft.rfft2(t, s=(n, n), workers=1)
+    p = np.fft.fftshift(f.real * f.real + f.imag * f.imag, axes=1)
+    p[:, n // 2, 0] = 0.0
+    total = p.sum(axis=(1, 2), keepdims=True)
+    return p / np.maximum(total, 1e-20), n
+
+
+def _lines(p: np.ndarray, n: int, phi_deg: np.ndarray, radii: np.ndarray, scale: np.ndarray | None = None):
+    """Power along lines of the spectra: for each patch e and each of its directions ``phi_deg`` (E, C) (of
+    the wave vector, y up, [0, 180)), at ``radii`` (R,) cycles a pixel (times the patch's ``scale`` (E,)
+    if given): (E, C, R), bilinear."""
+    e, c = phi_deg.shape
+    ph = np.radians(phi_deg)[..., None]
+    rr = radii[None, None, :] if scale is None else radii[None, None, :] * scale[:, None, None]
+    kx = rr * np.cos(ph)
+    ky = rr * np.sin(ph)  # y up
+    sign = np.where(kx < 0, -1.0, 1.0)  # the spectrum of a real patch is symmetric: use the half with kx >= 0
+    cols = sign * kx * n
+    rows = n // 2 - sign * ky * n  # row frequencies run down the image: -ky (after the sign flip)
+    idx = np.broadcast_to(np.arange(e)[:, None, None], cols.shape)
+    coords = np.stack([idx.ravel(), rows.ravel(), cols.ravel()])
+    return map_coordinates(p, coords, order=1, mode="nearest").reshape(e, c, len(radii))
+
+
+def _circ(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance (deg, [0, 90]) between axial angles."""
+    d = np.abs(np.mod(a - b, 180.0))
+    return np.minimum(d, 180.0 - d)
+
+
+def _fundamental(lines: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per line of the spectrum (..., R): the radius of its first peak of at least 0.3 of its highest (its
+    fundamental: a yarn's harmonics lie beyond it) and that peak's power."""
+    top = lines.max(axis=-1, keepdims=True)
+    left = np.concatenate([lines[..., :1], lines[..., :-1]], axis=-1)
+    right = np.concatenate([lines[..., 1:], lines[..., -1:]], axis=-1)
+    peak = (lines >= left) & (lines >= right) & (lines >= 0.3 * top) & (top > 0)
+    first = np.argmax(peak, axis=-1)
+    return radii[first], np.take_along_axis(lines, first[..., None], axis=-1)[..., 0]
+
+
+def _lattice_select(phi, lines, radii, r_view, max_systems, window_px, strong=None, floor=None):
+    """Per patch: which candidate directions are fibre systems, from their lines of the spectrum.
+
+    ``phi`` (E, C) candidate normals (NaN: none), ``lines`` (E, C, R) their spectra's lines, ``r_view`` the
+    view's yarn frequency, ``window_px`` the side of the analysed windows, ``strong`` (E, C) the candidates
+    a braid's systems may be taken from, ``floor`` (E,) the band's power in no particular direction (a
+    weave's second system stands ``ABOVE_FLOOR`` times above it). Returns the chosen candidates (lists of
+    indices, strongest first), each patch's yarn frequency (cycles/px) and
+    the weakest chosen system's power over the strongest's.
+    """
+    e = lines.shape[0]
+    fin = np.isfinite(phi)
+    lines = np.where(fin[..., None], lines, 0.0)
+    w = lines * (radii**2)[None, None, :]
+    best_r, best_p = _fundamental(lines, radii)  # (E, C)
+    best_w = best_p * best_r**2
+    near = (best_r >= 0.9 * r_view) & (best_r <= 1.12 * r_view) & (best_w > 0)
+    anchor = np.argmax(np.where(near, best_w, -1.0), axis=1)
+    r_tile = np.where(near.any(axis=1), best_r[np.arange(e), anchor], r_view)
+    in_band = (radii[None, :] >= BAND[0] * r_tile[:, None]) & (radii[None, :] <= BAND[1] * r_tile[:, None])
+    # (from beyond the window's leakage of the mean and the lighting: 2.5 bins of the unpadded window)
+    lo = np.maximum(_BELOW[0] * r_tile, 2.5 / window_px)
+    below = (radii[None, :] >= lo[:, None]) & (radii[None, :] <= _BELOW[1] * r_tile[:, None])
+    peak = np.max(np.where(in_band[:, None, :], w, 0.0), axis=2)  # (E, C)
+    peak_unweighted = np.max(np.where(in_band[:, None, :], lines, 0.0), axis=2)
+    under = np.max(np.where(below[:, None, :], lines, 0.0), axis=2)
+    ok = fin & (peak_unweighted > PEAKNESS * under) & (peak > 0)
+    # a braid's cyclic interlacing puts peaks at a third of the yarn frequency on its systems' lines: three
+    # strong candidates about 60 degrees apart, the strongest line among them, each with its peak in the
+    # band, need no clean line
+    strong = fin if strong is None else strong & fin
+    above = np.ones_like(ok) if floor is None else peak_unweighted >= ABOVE_FLOOR * floor[:, None]
+    top_strong = np.max(np.where(strong, peak, 0.0), axis=1)
+    ok3 = strong & (peak >= MIN_POWER[1] * top_strong[:, None])
+    order3 = np.argsort(-np.where(ok3, peak, -1.0), axis=1)[:, :6]
+    k3 = order3.shape[1]
+    ok3s = np.take_along_axis(ok3, order3, axis=1)
+    phi3 = np.take_along_axis(np.nan_to_num(phi), order3, axis=1)
+    s3 = _circ(phi3[:, :, None], phi3[:, None, :])
+    pair3 = (s3 >= 40.0) & (s3 <= 80.0) & ok3s[:, :, None] & ok3s[:, None, :]
+    tri = pair3[:, :, :, None] & pair3[:, None, :, :] & pair3[:, :, None, :]
+    x, y, z = np.meshgrid(np.arange(k3), np.arange(k3), np.arange(k3), indexing="ij")
+    tri &= ((x == 0) & (y > 0) & (y < z))[None]
+    tri &= (np.take_along_axis(peak, order3[:, :1], axis=1)[:, 0] >= 0.999 * top_strong)[:, None, None, None]
+    has3 = tri.reshape(e, -1).any(axis=1) & (max_systems >= 3)
+    first3 = np.argmax(tri.reshape(e, -1), axis=1)
+    # else one or two: the strongest clean line, and the strongest other one at least 60 degrees from it
+    sep = _circ(np.nan_to_num(phi)[:, :, None], np.nan_to_num(phi)[:, None, :])  # (E, C, C)
+    order = np.argsort(-np.where(ok, peak, -1.0), axis=1)
+    oks = np.take_along_axis(ok, order, axis=1)
+    a = order[:, 0]
+    rows = np.arange(e)
+    pa = peak[rows, a]
+    # where the lattice expects it (90 degrees from the first, give or take a shear) a second system's line
+    # need only peak in the band (a twill's off-axis peaks leak into it from below)
+    near90 = np.abs(90.0 - sep[rows, a]) <= 14.0
+    ok2 = ok | (near90 & fin & (peak_unweighted > under) & (peak > 0))
+    oks = np.take_along_axis(ok2, order, axis=1)
+    oks[:, 0] = np.take_along_axis(ok, order[:, :1], axis=1)[:, 0]
+    second = oks & (np.take_along_axis(sep[rows, a], order, axis=1) >= MIN_WOVEN_DEG)
+    second &= np.take_along_axis(above, order, axis=1)
+    second &= np.take_along_axis(peak, order, axis=1) >= MIN_POWER[0] * pa[:, None]
+    second[:, 0] = False
+    has2 = second.any(axis=1) & (max_systems >= 2)
+    # of those, the strongest weighted by how near 90 degrees it is (a twill's or satin's off-axis lattice
+    # peaks lie 15-40 degrees from a system's normal)
+    sep_o = np.take_along_axis(sep[rows, a], order, axis=1)
+    pref = np.take_along_axis(peak, order, axis=1) * np.exp(-(((90.0 - sep_o) / 15.0) ** 2))
+    b = order[rows, np.argmax(np.where(second, pref, -1.0), axis=1)]
+    chosen: list[list[int]] = []
+    weakest = np.zeros(e)
+    for i in range(e):
+        if has3[i]:
+            xi, yi, zi = np.unravel_index(first3[i], (k3, k3, k3))
+            sel = [int(order3[i, xi]), int(order3[i, yi]), int(order3[i, zi])]
+        elif oks[i, 0]:
+            sel = [int(a[i]), int(b[i])] if has2[i] else [int(a[i])]
+        else:
+            chosen.append([])
+            continue
+        chosen.append(sel)
+        weakest[i] = min(peak[i, j] for j in sel) / max(peak[i, j] for j in sel)
+    return chosen, r_tile, weakest
+
+
+def lattice_directions_stack(
+    tiles: np.ndarray,
+    inner: int,
+    margin: int = 4,
+    max_systems: int = 3,
+    min_contrast: float = 1.5,
+    refine_window_deg: float = 5.0,
+) -> list[FibreResult]:
+    """The fibre systems of many patches by the weave's lattice (see the module docstring).
+
+    ``tiles`` (E, S, S) grey are the analysis windows, each centred on its patch of ``inner`` pixels;
+    the gradients are taken over the patch and ``margin`` pixels around it (as
+    :func:`fibre_directions_stack`), the spectrum over the whole window. Each result carries the yarn
+    spacing found (``spacing_px``)."""
+    t = np.asarray(tiles, np.float32)
+    if t.ndim != 3 or t.shape[1] != t.shape[2]:
+        raise VisionError(f"lattice_directions_stack: expected square tiles (E, S, S), got {t.shape}")
+    e, s, _ = t.shape
+    off = (s - inner) // 2 - margin
+    if inner < 8 or off < 0:
+        raise VisionError(f"lattice_directions_stack: a patch of {inner} px and margin {margin} does not fit {s} px")
+    hog = t[:, off : off + inner + 2 * margin, off : off + inner + 2 * margin]
+    sz = hog.shape[1]
+    gx, gy = gradients(hog.reshape(e * sz, sz))
+    gx = gx.reshape(e, sz, sz)[:, margin:-margin, margin:-margin]
+    gy = gy.reshape(e, sz, sz)[:, margin:-margin, margin:-margin]
+    hist, s2, c2, energy = _histograms(gx, gy, 2.0, None)
+    cand = _peak_candidates(hist, 0.1, 10.0, min_contrast, 0.05)
+    kept = _separated_peaks(hist, cand, 6, 10.0)
+    textured = np.array([len(k) > 0 for k in kept])
+    radii = np.linspace(1.2 / s, 0.47, _RADII)
+    # candidates: the histogram's peaks, as wave-vector directions (deg, [0, 180)), and their heights
+    phi = np.full((e, 6), np.nan)
+    height = np.zeros((e, 6))
+    for i, k in enumerate(kept):
+        phi[i, : len(k)] = np.asarray(k, float) * (180.0 / BINS)
+        height[i, : len(k)] = hist[i, k]
+    strong = height >= 0.25 * height.max(axis=1, keepdims=True)
+    chunks = range(0, e, _CHUNK)
+    spectra = [_spectra(t[c0 : c0 + _CHUNK]) for c0 in chunks]
+
+    def lines_of(directions: np.ndarray, radii_: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+        return np.concatenate(
+            [
+                _lines(
+                    p,
+                    n,
+                    np.nan_to_num(directions[c0 : c0 + _CHUNK]),
+                    radii_,
+                    None if scale is None else scale[c0 : c0 + _CHUNK],
+                )
+                for (p, n), c0 in zip(spectra, chunks, strict=True)
+            ]
+        )
+
+    lines = lines_of(phi, radii)
+    # the view's yarn frequency: a vote over the patches of their strong candidates' fundamentals, each
+    # weighted by the gradients behind it (edges run along the yarns: the floats' coarser patterns, a
+    # twill's diagonal, a satin's binding points, hold much power in the spectrum but few edges)
+    fr, _ = _fundamental(np.where(np.isfinite(phi)[..., None], lines, 0.0), radii)
+    at = np.clip(np.searchsorted(radii, fr), 0, len(radii) - 1)
+    peak_w = height / np.maximum(height.max(axis=1, keepdims=True), 1e-20)
+    vote = np.bincount(at.ravel(), np.where(peak_w >= 0.3, peak_w, 0.0).ravel(), len(radii))
+    vote = np.convolve(vote, [0.5, 1.0, 0.5], mode="same")
+    r_view = float(radii[np.argmax(vote)])
+    chosen, r_tile, _ = _lattice_select(phi, lines, radii, r_view, 1, s)
+    # about the first system: the lattice's hypotheses (a second at about 90 degrees, a braid's at +-60),
+    # of each group of offsets the direction with the strongest peak in the band
+    first = np.array([phi[i, ch[0]] if ch else np.nan for i, ch in enumerate(chosen)])
+    hyp = np.concatenate([first[:, None] + d + _HYPOTHESES[None, :] for d in (90.0, 60.0, -60.0)], axis=1) % 180.0
+    hv = lines_of(hyp, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
+    m = len(_HYPOTHESES)
+    pick = np.argmax(hv.reshape(e, 3, m), axis=2)  # (E, 3)
+    hyp_phi = hyp.reshape(e, 3, m)[np.arange(e)[:, None], np.arange(3)[None, :], pick]
+    with np.errstate(invalid="ignore"):
+        near = np.nanmin(_circ(hyp_phi[:, :, None], phi[:, None, :]), axis=2, initial=90.0) < 3.0
+    hyp_phi = np.where(near, np.nan, hyp_phi)
+    hyp_lines = lines_of(hyp_phi, radii)
+    phi = np.concatenate([phi, hyp_phi], axis=1)
+    lines = np.concatenate([lines, hyp_lines], axis=1)
+    strong = np.concatenate([strong, np.zeros(hyp_phi.shape, bool)], axis=1)
+    around = (np.nan_to_num(first)[:, None] + np.arange(0.0, 180.0, 15.0)[None, :]) % 180.0
+    floor = np.median(lines_of(around, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2), axis=1)
+    chosen, r_tile, weakest = _lattice_select(phi, lines, radii, r_view, max_systems, s, strong, floor)
+    found = np.array([bool(ch) and textured[i] for i, ch in enumerate(chosen)])
+    # one system only where the histogram agrees: its direction must be one of the histogram's main peaks
+    # (a checkerboard of floats without a yarn grid shows one clean diagonal line; its edges do not)
+    main = np.where(height >= 0.5 * height.max(axis=1, keepdims=True), phi[:, : height.shape[1]], np.nan)
+    for i, ch in enumerate(chosen):
+        if found[i] and len(ch) == 1:
+            with np.errstate(invalid="ignore"):
+                found[i] = bool(np.nanmin(_circ(main[i], phi[i, ch[0]]), initial=90.0) <= 6.0)
+    chosen = [ch if found[i] else [] for i, ch in enumerate(chosen)]
+    pr = np.array([i for i, ch in enumerate(chosen) for _ in ch], dtype=np.int64)
+    pc = np.array([int(round(phi[i, j] * BINS / 180.0)) % BINS for i, ch in enumerate(chosen) for j in ch], np.int64)
+    angles = _refined_angles(s2, c2, energy, pr, pc, 25.0, refine_window_deg)
+    nsys = np.array([len(ch) for ch in chosen])
+    conf = _confidence(hist, pr, pc, nsys, 25.0)
+    conf = np.where(nsys > 1, conf * np.sqrt(np.clip(weakest * 10.0, 0.0, 1.0)), conf)
+    out = _results(nsys, angles, hist[pr, pc] if len(pr) else np.zeros(0), conf)
+    # where the lattice shows nothing clean, the histogram's reading (without a spacing)
+    missing = np.flatnonzero(~found & textured)
+    if len(missing):
+        base = _analyse(gx[missing], gy[missing], None, max_systems, 0.35, 25.0, min_contrast, refine_window_deg)
+        for i, r in zip(missing, base, strict=True):
+            out[i] = r
+    spacing = np.round(1.0 / r_tile, 4).tolist()
+    return [
+        FibreResult(r.n_systems, r.angles_deg, r.confidence, r.peaks, spacing[i]) if found[i] else r
+        for i, r in enumerate(out)
+    ]

@@ -497,13 +497,15 @@ def inspect_frames(
     good_deg: float = 45.0,
     acceptable_deg: float = 65.0,
     max_systems: int = 3,
+    method: str = "lattice",
 ) -> FibreInspection:
     """The fibre inspection of ``frames`` (each with its ``T_base_cam``, from one or more views): their points
     merged in the base frame and cropped to ``space = (lo_xyz, hi_xyz)`` (default: every point), meshed into
     elements of ``element_mm``, each ranked by its view angle (``good_deg``, ``acceptable_deg``) and read for
-    up to ``max_systems`` fibre systems in its best view (:func:`vision.fibre_map.inspect_fibre`)."""
+    up to ``max_systems`` fibre systems in its best view by ``method`` (``"lattice"`` or ``"hog"``,
+    :func:`vision.fibre_map.inspect_fibre`)."""
     box = None if space is None else (np.asarray(space[0], float), np.asarray(space[1], float))
-    return inspect_fibre(frames, box, element_mm, good_deg, acceptable_deg, max_systems=max_systems)
+    return inspect_fibre(frames, box, element_mm, good_deg, acceptable_deg, max_systems=max_systems, method=method)
 
 
 class FibreWriter(Protocol):

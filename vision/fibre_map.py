@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from vision.errors import NoValidDepth, VisionError
-from vision.fibre import fibre_directions_stack
+from vision.fibre import METHODS, fibre_directions_stack, lattice_directions_stack
 from vision.poses import invert, transform_points
 from vision.surface import SurfaceMesh, merge_points, surface_mesh
 
@@ -36,9 +36,10 @@ class ElementResult:
     angles_deg: tuple[float, ...] = ()
     directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     confidence: float = 0.0
+    spacing_mm: float | None = None  # the yarn spacing the lattice method found
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "id": int(self.id),
             "x": round(float(self.centre[0]), 3),
             "y": round(float(self.centre[1]), 3),
@@ -48,6 +49,9 @@ class ElementResult:
             "rank": self.rank,
             "confidence": round(float(self.confidence), 4),
         }
+        if self.spacing_mm is not None:
+            out["spacing_mm"] = round(float(self.spacing_mm), 4)
+        return out
 
 
 @dataclass
@@ -56,6 +60,7 @@ class FibreInspection:
 
     mesh: SurfaceMesh
     results: list[ElementResult]
+    method: str = "lattice"
 
     @property
     def evaluated(self) -> list[ElementResult]:
@@ -63,6 +68,7 @@ class FibreInspection:
 
     def to_json(self) -> dict:
         return {
+            "method": self.method,
             "elements": len(self.results),
             "evaluated": len(self.evaluated),
             "results": [r.to_json() for r in self.results],
@@ -185,6 +191,7 @@ def evaluate(
     min_tile_px: int = 16,
     max_tile_px: int = 96,
     oversample: float = 1.0,
+    method: str = "lattice",
 ) -> FibreInspection:
     """Fibre orientation on every element of ``mesh`` that a frame sees well enough.
 
@@ -194,7 +201,14 @@ def evaluate(
     0.3 degrees better, at twice the time), and its fibre systems found by
     :func:`vision.fibre.fibre_directions` on the rectified patch, so angles are in the tangent plane from e1
     towards e2 (:func:`tangent_frames`).
+
+    ``method``: ``"lattice"`` (:func:`vision.fibre.lattice_directions_stack`: the weave's lattice in the
+    spectrum of a window of 1.5 elements about each element, the systems' angles from the element's
+    gradients; each element gets the yarn spacing found, ``spacing_mm``) or ``"hog"`` (the paper's
+    histogram of gradient orientations alone, :func:`vision.fibre.fibre_directions_stack`).
     """
+    if method not in METHODS:
+        raise VisionError(f"evaluate: method must be one of {', '.join(METHODS)}, got {method!r}")
     ranking = rank_views(mesh, frames, good_deg, acceptable_deg)
     e1, e2 = tangent_frames(mesh.normals)
     results = [ElementResult(i, mesh.centres[i], mesh.normals[i], str(ranking.rank[i])) for i in range(len(mesh))]
@@ -205,8 +219,12 @@ def evaluate(
         _, z = _project(frame, mesh.centres[ids])
         px_per_mm = frame.K[0, 0] / np.maximum(z, 1e-6)
         tile = int(np.clip(np.round(np.median(px_per_mm) * mesh.element_mm * oversample), min_tile_px, max_tile_px))
-        tiles = rectified_tiles(frame, mesh, ids, tile)
-        found = fibre_directions_stack(tiles, 4, max_systems)
+        if method == "hog":
+            found = fibre_directions_stack(rectified_tiles(frame, mesh, ids, tile), 4, max_systems)
+        else:
+            window = max(4, int(round(0.25 * tile)))  # a window of 1.5 elements for the spectrum
+            found = lattice_directions_stack(rectified_tiles(frame, mesh, ids, tile, window), tile, 4, max_systems)
+        mm_per_px = mesh.element_mm / tile
         for i, f in zip(ids, found, strict=True):
             a = np.radians(np.asarray(f.angles_deg, float))
             r = results[i]
@@ -216,7 +234,8 @@ def evaluate(
             r.angles_deg = f.angles_deg
             r.directions = np.cos(a)[:, None] * e1[i] + np.sin(a)[:, None] * e2[i]
             r.confidence = f.confidence
-    return FibreInspection(mesh, results)
+            r.spacing_mm = None if f.spacing_px is None else f.spacing_px * mm_per_px
+    return FibreInspection(mesh, results, method)
 
 
 def inspect_fibre(
@@ -228,14 +247,16 @@ def inspect_fibre(
     max_systems: int = 3,
     stride: int = 4,
     oversample: float = 1.0,
+    method: str = "lattice",
 ) -> FibreInspection:
     """The whole pipeline on frames (each with its ``T_base_cam``): merge their points in the base frame,
     crop to ``box`` (the space of interest), mesh, rank, rectify, read the fibres. ``stride``: every so
-    many pixels' depth (rows and columns) builds the mesh (4: about 100 points an element at 4 px/mm)."""
+    many pixels' depth (rows and columns) builds the mesh (4: about 100 points an element at 4 px/mm);
+    ``method``: ``"lattice"`` or ``"hog"`` (:func:`evaluate`)."""
     if not frames:
         raise VisionError("inspect_fibre: no frames")
     for k, f in enumerate(frames):
         if not np.any(f.depth_mm > 0):
             raise NoValidDepth(f"inspect_fibre: frame {k} has no valid depth (every depth_mm pixel is 0)")
     mesh = surface_mesh(merge_points(frames, box, stride), element_mm, box)
-    return evaluate(mesh, frames, good_deg, acceptable_deg, max_systems, oversample=oversample)
+    return evaluate(mesh, frames, good_deg, acceptable_deg, max_systems, oversample=oversample, method=method)

@@ -36,6 +36,12 @@ def register(sub) -> None:
     angle = number(0, 90, above=True)
     fi.add_argument("--good-deg", type=angle, default=45.0, help="view angle up to which an element is good")
     fi.add_argument("--acceptable-deg", type=angle, default=65.0, help="... acceptable (else not evaluated)")
+    fi.add_argument(
+        "--method",
+        choices=("lattice", "hog"),
+        default="lattice",
+        help="lattice: the weave's lattice in the spectrum (default); hog: the paper's gradient histogram alone",
+    )
     fi.add_argument("-o", "--output", required=True, help="folder for the CSV, JSON, VTK, Abaqus and overlays")
     fi.add_argument("--json", action="store_true", help="print the elements as JSON")
     fi.set_defaults(func=_cmd_inspect_fibre)
@@ -77,7 +83,7 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
     frames = [Frame.load(f) for f in args.frames]
     require_depth(frames, args.frames)
     t0 = time.perf_counter()
-    result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg)
+    result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg, method=args.method)
     seconds = time.perf_counter() - t0
     out = Path(args.output)
     try:
@@ -90,7 +96,7 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
         ev = result.evaluated
         systems = np.bincount([r.n_systems for r in ev], minlength=4) if ev else np.zeros(4, int)
         print(
-            f"{len(result.results)} elements, {len(ev)} evaluated "
+            f"{len(result.results)} elements, {len(ev)} evaluated by {result.method} "
             f"({sum(r.rank == 'good' for r in ev)} good) in {seconds:.2f} s; fibre systems 0/1/2/3: "
             f"{'/'.join(str(int(n)) for n in systems[:4])}; written to {out}"
         )

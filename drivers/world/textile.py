@@ -96,7 +96,7 @@ from vision.camera import pixel_rays, rays_for_pixels
 from vision.frame import Frame
 from vision.poses import invert, pose_from_xyzrpy, transform_points
 
-Weave = Literal["ud", "plain", "twill", "triaxial"]
+Weave = Literal["ud", "ncf", "plain", "twill", "twill31", "satin5", "satin8", "triaxial"]
 Shape = Literal["flat", "dome", "cylinder"]
 
 #: Fibre systems of each weave: (direction relative to the first system in degrees, share of the shear).
@@ -104,18 +104,28 @@ WEAVE_SYSTEMS: dict[str, tuple[tuple[float, float], ...]] = {
     "ud": ((0.0, 0.0),),
     "plain": ((0.0, 0.5), (90.0, -0.5)),
     "twill": ((0.0, 0.5), (90.0, -0.5)),
+    "twill31": ((0.0, 0.5), (90.0, -0.5)),
+    "satin5": ((0.0, 0.5), (90.0, -0.5)),
+    "satin8": ((0.0, 0.5), (90.0, -0.5)),
+    "ncf": ((0.0, 0.5), (90.0, -0.5)),  # two plies, the second seen through the first's gaps
     "triaxial": ((0.0, 0.0), (60.0, 0.5), (-60.0, -0.5)),
 }
 
 #: Default colours (RGB): yarn, gap between yarns, and the sheen's strength (fraction of white at its peak).
 CARBON = ((64.0, 66.0, 72.0), (14.0, 14.0, 16.0), 0.22)
 GLASS = ((228.0, 228.0, 220.0), (120.0, 122.0, 118.0), 0.06)
+ARAMID = ((206.0, 172.0, 64.0), (96.0, 76.0, 24.0), 0.10)
+MATERIALS = {"carbon": CARBON, "glass": GLASS, "aramid": ARAMID}
+#: 2-system weaves: which system is on top at the crossing of yarn i (system 0) and yarn j (system 1)
+_SATIN = {"satin5": (5, 2), "satin8": (8, 3)}  # harness and step
 
 # Shading as in drivers.world.render (its _LIGHT, _AMBIENT, _DIFFUSE are private, so copied here).
 DEFAULT_LIGHT = (0.25, 0.35, 1.0)
 _AMBIENT, _DIFFUSE = 0.35, 0.65
 _SHEEN_EXPONENT = 24.0  # Kajiya-Kay exponent of the fibres' anisotropic highlight
 _FILL = {"ud": 0.94, "plain": 0.88, "twill": 0.88, "triaxial": 0.86}  # yarn width / pitch
+_FILL_DEFAULT = 0.88
+_EDGE = {"dark": 0.0, "soft": 0.55, "sharp": 0.0}  # brightness at a yarn's edge relative to its crown
 _UD_GAP = 0.5  # UD: brightness of the (faint) gaps relative to the yarns' crowns
 _YARN_SIGMA, _ALONG_SIGMA, _FINE_SIGMA, _CLOUD_SIGMA = 0.05, 0.04, 0.03, 0.04
 _FADE_PX = (1.2, 2.0)  # yarn pitch (px) at which the texture has faded to its mean / is at full contrast
@@ -133,8 +143,11 @@ class TextileSpec:
     Attributes
     ----------
     weave:
-        ``"ud"`` (one system), ``"plain"`` or ``"twill"`` (2/2; two systems at 90 degrees) or
-        ``"triaxial"`` (a braid: three systems at 0, +60 and -60 degrees).
+        ``"ud"`` (one system), ``"plain"``, ``"twill"`` (2/2), ``"twill31"`` (3/1), ``"satin5"`` and
+        ``"satin8"`` (5- and 8-harness satin, steps 2 and 3; the first system floats over 4 and 7 yarns),
+        ``"ncf"`` (a biaxial non-crimp fabric: two plies at 90 degrees, the second seen through the gaps of
+        the first; give it a ``fill`` below 1) -- all two systems at 90 degrees -- or ``"triaxial"`` (a braid:
+        three systems at 0, +60 and -60 degrees).
     yarns_per_cm:
         Yarns a centimetre in every system (6: the paper's twill prepreg).
     angle_deg:
@@ -145,30 +158,65 @@ class TextileSpec:
         Largest draping shear: the angle between the systems departs from 90 (triaxial: 60) degrees by up
         to about this much, growing from the part's centre towards its corners along the diagonals.
     material:
-        ``"carbon"`` (dark grey, with sheen) or ``"glass"`` (white): the default colours.
+        ``"carbon"`` (dark grey, with sheen), ``"glass"`` (white) or ``"aramid"`` (yellow): the default colours.
     colour, gap_colour, sheen:
         Override the material's yarn colour, gap colour (RGB, 0-255) and sheen strength (0-1).
     seed:
         Seed of the per-yarn brightness variation and the fine texture.
+    profile:
+        The yarn's brightness across it: ``"crowned"`` (``1 - x**4``), ``"flat"`` (a tape, ``1 - x**12``) or
+        ``"elliptical"`` (``sqrt(1 - x**2)``).
+    fill:
+        Yarn width over pitch (1 - the gap between yarns); None: the weave's default.
+    boundary:
+        What bounds a yarn and a float: ``"dark"`` gaps (the profile falls to the gap colour), ``"soft"``
+        (it stays at about half the crown's brightness) or ``"sharp"`` (a flat top with a hard edge).
+    system_gain:
+        Brightness of each system's yarns (the sheen of carbon depends on the fibre direction: the systems
+        may differ in either order); None: all 1.
+    streaks:
+        Strength of the fine specular streaks along the filaments (0.03: faint).
+    crimp:
+        How much a yarn darkens where it dives under a crossing yarn at the end of a float (0-1).
+    stitch:
+        ``"none"``, ``"binder"`` (straight threads, e.g. across a UD) or ``"tricot"`` (zig-zag chains, as on
+        a non-crimp fabric), ``stitch_mm`` apart, at ``stitch_angle_deg`` from the first system, in
+        ``stitch_colour``. They are not fibre systems: the truth does not list them.
     """
 
     weave: Weave = "twill"
     yarns_per_cm: float = 6.0
     angle_deg: float = 0.0
     shear_deg: float = 0.0
-    material: Literal["carbon", "glass"] = "carbon"
+    material: Literal["carbon", "glass", "aramid"] = "carbon"
     colour: tuple[float, float, float] | None = None
     gap_colour: tuple[float, float, float] | None = None
     sheen: float | None = None
     seed: int = 0
+    profile: Literal["crowned", "flat", "elliptical"] = "crowned"
+    fill: float | None = None
+    boundary: Literal["dark", "soft", "sharp"] = "dark"
+    system_gain: tuple[float, ...] | None = None
+    streaks: float = _FINE_SIGMA
+    crimp: float = 0.0
+    stitch: Literal["none", "binder", "tricot"] = "none"
+    stitch_mm: float = 5.0
+    stitch_angle_deg: float = 90.0
+    stitch_colour: tuple[float, float, float] = (205.0, 205.0, 198.0)
 
     def __post_init__(self) -> None:
         if self.weave not in WEAVE_SYSTEMS:
             raise ValueError(f"weave must be one of {', '.join(WEAVE_SYSTEMS)}, got {self.weave!r}")
         if not self.yarns_per_cm > 0:
             raise ValueError(f"yarns_per_cm must be positive, got {self.yarns_per_cm}")
-        if self.material not in ("carbon", "glass"):
-            raise ValueError(f"material must be 'carbon' or 'glass', got {self.material!r}")
+        if self.material not in MATERIALS:
+            raise ValueError(f"material must be one of {', '.join(MATERIALS)}, got {self.material!r}")
+        if self.profile not in ("crowned", "flat", "elliptical") or self.boundary not in _EDGE:
+            raise ValueError(f"unknown yarn profile {self.profile!r} or boundary {self.boundary!r}")
+        if self.fill is not None and not 0.5 <= self.fill <= 1.0:
+            raise ValueError(f"fill must be in [0.5, 1], got {self.fill}")
+        if self.stitch not in ("none", "binder", "tricot") or not self.stitch_mm > 0:
+            raise ValueError(f"unknown stitch {self.stitch!r} or stitch_mm {self.stitch_mm}")
         if abs(self.shear_deg) >= 45.0:
             raise ValueError(f"shear_deg must be below 45 degrees, got {self.shear_deg}")
 
@@ -179,7 +227,7 @@ class TextileSpec:
 
     def colours(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(yarn RGB, gap RGB, sheen) with the material's defaults filled in."""
-        yarn, gap, sheen = CARBON if self.material == "carbon" else GLASS
+        yarn, gap, sheen = MATERIALS[self.material]
         return (
             np.asarray(self.colour if self.colour is not None else yarn, float),
             np.asarray(self.gap_colour if self.gap_colour is not None else gap, float),
@@ -365,8 +413,15 @@ class _Texture:
         rng = np.random.default_rng(spec.seed)
         self.lattice = rng.standard_normal(256 * 256).astype(np.float32)
         self.yarn_var = rng.standard_normal((len(self.systems), 4096)).astype(np.float32)
-        fill = _FILL[spec.weave]
-        self.profile = _cosine_series(lambda f: _yarn_profile(f, fill))
+        fill = _FILL.get(spec.weave, _FILL_DEFAULT) if spec.fill is None else float(spec.fill)
+        self.fill = fill
+        self.profile = _cosine_series(lambda f: _yarn_profile(f, fill, spec.profile, spec.boundary))
+        gain = (1.0, 0.7) if spec.weave == "ncf" else (1.0,) * len(self.systems)  # the lower ply in shade
+        self.gain = np.asarray(spec.system_gain if spec.system_gain is not None else gain, np.float32)
+        if len(self.gain) != len(self.systems):
+            raise ValueError(f"system_gain needs {len(self.systems)} values, got {len(self.gain)}")
+        yarn, gap, _ = spec.colours()
+        self.stitch_albedo = float((np.mean(spec.stitch_colour) - gap.mean()) / max(yarn.mean() - gap.mean(), 1.0))
         self.mean_albedo = (0.0, 0.0) if reference else _mean_albedo(spec)
 
     # -- phase fields ---------------------------------------------------------------------------
@@ -442,9 +497,7 @@ class _Texture:
         if n == 1:
             top = np.zeros(len(s), np.int8)
         elif n == 2:
-            m = (ints[0] + ints[1]) & 3
-            # plain: alternating; twill 2/2: floats over two yarns, stepping one yarn a row
-            top = (m & 1).astype(np.int8) if self.weave == "plain" else (m >> 1).astype(np.int8)
+            top = self._top2(ints[0], ints[1], phis[0] - idx[0])
         else:
             o01 = ((ints[0] + ints[1]) & 1) == 0  # system 0 over system 1 at this crossing
             o12 = ((ints[1] + ints[2]) & 1) == 0
@@ -463,16 +516,74 @@ class _Texture:
         var = self.yarn_var[top, i_top & 4095] * np.float32(_YARN_SIGMA)
         row = i_top * 7 + top.astype(np.int64) * 131  # each yarn its own row of the lattice
         var += self._noise1(row, a_top / 25.0) * np.float32(_ALONG_SIGMA * (1.5 if n == 1 else 1.0))
+        streaks = np.float32(self.spec.streaks)
         if att is None:
-            var += self._noise2(phi_top * 6.0, a_top / 2.0) * np.float32(_FINE_SIGMA)
+            var += self._noise2(phi_top * 6.0, a_top / 2.0) * streaks
         else:  # streaks a sixth of a yarn wide fade like the 6th harmonic: skipped when they are gone
             e36 = att[0] ** 36
             if float(e36.max()) > _NEGLIGIBLE:
-                var += self._noise2(phi_top * 6.0, a_top / 2.0) * (np.float32(_FINE_SIGMA) * e36)
+                var += self._noise2(phi_top * 6.0, a_top / 2.0) * (streaks * e36)
         if n == 1:
             crown = np.float32(_UD_GAP) + np.float32(1.0 - _UD_GAP) * yarn
-            return crown + np.float32(1.0 - _UD_GAP) * yarn * var, crown, top
-        return yarn * (np.float32(1.0) + var), yarn, top
+            a = crown + np.float32(1.0 - _UD_GAP) * yarn * var
+        else:
+            if self.spec.crimp > 0 and n == 2 and self.weave != "ncf":
+                yarn = yarn * (np.float32(1.0) - np.float32(self.spec.crimp) * self._dip(ints, phis, idx, top))
+            a, crown = yarn * (np.float32(1.0) + var), yarn
+        if self.spec.system_gain is not None or self.weave == "ncf":
+            g = self.gain[top]
+            a, crown = a * g, crown * g
+        if self.spec.stitch != "none":
+            cover = self._stitch(s, t, None if blur is None else blur[0] / self.p)
+            a = a + cover * (np.float32(self.stitch_albedo) - a)
+            crown = crown * (np.float32(1.0) - cover)
+        return a, crown, top
+
+    def _top2(self, i: np.ndarray, j: np.ndarray, f0: np.ndarray) -> np.ndarray:
+        """Which system (0, 1) is on top at the crossing of yarn ``i`` of system 0 and ``j`` of system 1
+        (``f0``: where across its yarn system 0 is, for a non-crimp fabric's gaps)."""
+        w = self.weave
+        if w == "plain":  # alternating
+            return ((i + j) & 1).astype(np.int8)
+        if w == "twill":  # 2/2: floats over two yarns, stepping one yarn a row
+            return (((i + j) & 3) >> 1).astype(np.int8)
+        if w == "twill31":  # 3/1: system 0 floats over three
+            return (((i + j) & 3) == 0).astype(np.int8)
+        if w in _SATIN:  # one binding point a repeat, stepping ``step`` yarns a row
+            h, step = _SATIN[w]
+            return (np.mod(j - step * i, h) == 0).astype(np.int8)
+        return (np.abs(f0 - 0.5) > 0.5 * self.fill).astype(np.int8)  # ncf: the lower ply in the upper's gaps
+
+    def _dip(self, ints, phis, idx, top) -> np.ndarray:
+        """0-1: how far down the top yarn dives towards the end of its float (crimp), 1 at the crossing."""
+        i, j = ints
+        f0 = (phis[0] - idx[0]).astype(np.float32)
+        f1 = (phis[1] - idx[1]).astype(np.float32)
+        # along a yarn of system 0 the crossings are system 1's yarns j; the float ends where j -/+ 1 is not 0's
+        end0 = np.where(f1 < 0.5, self._top2(i, j - 1, f0) != 0, self._top2(i, j + 1, f0) != 0)
+        end1 = np.where(f0 < 0.5, self._top2(i - 1, j, f0) != 1, self._top2(i + 1, j, f0) != 1)
+        d0 = (2.0 * f1 - 1.0) ** 2 * end0
+        d1 = (2.0 * f0 - 1.0) ** 2 * end1
+        return np.where(top == 0, d0, d1).astype(np.float32)
+
+    def _stitch(self, s: np.ndarray, t: np.ndarray, sigma_mm: np.ndarray | None) -> np.ndarray:
+        """0-1: how much of the point is covered by a stitching thread (0.25 mm wide, filtered with the
+        pixel's blur ``sigma_mm``), the threads ``stitch_mm`` apart at ``stitch_angle_deg`` from system 0
+        (tricot: zig-zag chains, 2.5 mm a stitch, swinging over 0.7 of the spacing)."""
+        spec = self.spec
+        th = math.radians(spec.angle_deg + spec.stitch_angle_deg)
+        along = math.cos(th) * s + math.sin(th) * t
+        across = math.cos(th) * t - math.sin(th) * s
+        slope = 0.0
+        if spec.stitch == "tricot":
+            amp, length = 0.35 * spec.stitch_mm, 2.5
+            q = np.mod(along / length, 2.0)
+            across = across + amp * (np.abs(q - 1.0) - 0.5) * 2.0
+            slope = 2.0 * amp / length
+        d = (np.mod(across / spec.stitch_mm + 0.5, 1.0) - 0.5) * (spec.stitch_mm / math.hypot(1.0, slope))
+        width = 0.25 / 2.5  # the thread's Gaussian sigma, mm
+        var = width * width + (0.0 if sigma_mm is None else np.square(sigma_mm))
+        return (np.exp(-0.5 * d * d / var) * (width / np.sqrt(var))).astype(np.float32)
 
     def cloud(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The faint low-frequency cloudiness (a factor near 1)."""
@@ -483,12 +594,21 @@ _HARMONICS = 6
 _NEGLIGIBLE = 1e-4  # a harmonic's gain below which it is left out
 
 
-def _yarn_profile(f: np.ndarray, fill: float) -> np.ndarray:
+def _yarn_profile(f: np.ndarray, fill: float, profile: str = "crowned", boundary: str = "dark") -> np.ndarray:
     """Brightness across a yarn at ``f`` in [0, 1) across its pitch: a rounded crown ``1 - x**4`` over the
-    yarn's width (``fill`` of the pitch, centred), 0 in the gap."""
+    yarn's width (``fill`` of the pitch, centred), 0 in the gap (see :class:`TextileSpec` for the others)."""
     x = (f - 0.5) * (2.0 / fill)
     x2 = np.minimum(x * x, 1.0)
-    return 1.0 - x2 * x2
+    if boundary == "sharp":
+        shape = (x2 < 1.0).astype(float)
+    elif profile == "flat":
+        shape = 1.0 - x2**6
+    elif profile == "elliptical":
+        shape = np.sqrt(1.0 - x2)
+    else:
+        shape = 1.0 - x2 * x2
+    edge = _EDGE[boundary]
+    return np.where(x2 < 1.0, edge + (1.0 - edge) * shape, edge if fill >= 0.999 else 0.0)
 
 
 def _cosine_series(fn) -> np.ndarray:
@@ -1041,3 +1161,109 @@ def curved_panel(
     spec = TextileSpec(weave=weave, angle_deg=angle_deg, shear_deg=shear_deg, **textile)
     part = TextilePart("cylinder", _pose(pose), size_mm, spec, radius_mm=radius_mm)
     return TextileScene([part], table_z_mm)
+
+
+# -- a broad family of textiles, and a held-out part of it ----------------------------------------------
+#: The families :func:`random_textile` draws from.
+FAMILIES: tuple[str, ...] = ("ud", "ncf", "plain", "twill", "twill31", "satin5", "satin8", "triaxial")
+#: Seeds a method may be tuned on (any family but the held-out families).
+TUNING_SEEDS = range(0, 1000)
+#: The held-out set: these seeds of every family, and every seed of ``HELD_OUT_FAMILIES``. No parameter of
+#: the fibre methods is tuned on them; the benchmark reports them separately.
+HELD_OUT_SEEDS = range(1000, 1100)
+HELD_OUT_FAMILIES: tuple[str, ...] = ("twill31", "satin8")
+
+
+def held_out(family: str, seed: int) -> bool:
+    """Whether a draw of :func:`random_textile` belongs to the held-out set."""
+    return family in HELD_OUT_FAMILIES or seed in HELD_OUT_SEEDS
+
+
+@dataclass(frozen=True)
+class Imaging:
+    """How a frame of a random textile is taken: lens blur and colour noise (the :class:`DepthNoise`
+    fields), JPEG quality (None: no compression), and a lighting gradient (the brightness changes by up to
+    ``gradient`` of its mean across the image, along ``gradient_deg``)."""
+
+    blur_px: float = 0.7
+    color_sigma: float = 3.0
+    jpeg_quality: int | None = None
+    gradient: float = 0.0
+    gradient_deg: float = 0.0
+    light: tuple[float, float, float] = DEFAULT_LIGHT
+
+    def noise(self) -> DepthNoise:
+        """The D435's noise with this lens blur and colour noise."""
+        return DepthNoise(optical_blur_px=self.blur_px, color_sigma=self.color_sigma)
+
+
+def random_textile(family: str, seed: int) -> tuple[TextileSpec, Imaging]:
+    """A textile of ``family`` (one of :data:`FAMILIES`) and the imaging conditions, drawn from ``seed``:
+    yarn spacing 3-10 yarns/cm, profile, gaps 0-25 % (non-crimp fabrics 8-25 %: the lower ply shows
+    through), float boundaries, each system's brightness (either way round, or equal), streaks, crimp,
+    carbon, glass or aramid, first-system angle, stitching on UD (binder) and NCF (tricot); blur, noise,
+    JPEG artefacts and a lighting gradient.
+
+    >>> spec, imaging = random_textile("satin5", 3)
+    >>> spec.weave, 3.0 <= spec.yarns_per_cm <= 10.0, held_out("satin5", 3), held_out("satin8", 3)
+    ('satin5', True, False, True)
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    rng = np.random.default_rng([FAMILIES.index(family), int(seed)])
+    n = len(WEAVE_SYSTEMS[family])
+    gains = np.ones(n)
+    kind = rng.integers(3)  # equal, the first brighter, the others brighter
+    contrast = rng.uniform(0.35, 0.85)
+    if kind == 1:
+        gains[1:] = contrast
+    elif kind == 2:
+        gains[0] = contrast
+    gap = rng.uniform(0.08, 0.25) if family == "ncf" else (rng.uniform(0.0, 0.25) if rng.random() < 0.8 else 0.0)
+    material = str(rng.choice(["carbon", "carbon", "carbon", "glass", "aramid"]))
+    stitch = "binder" if family == "ud" and rng.random() < 0.7 else ("tricot" if family == "ncf" else "none")
+    spec = TextileSpec(
+        weave=family,  # type: ignore[arg-type]
+        yarns_per_cm=float(rng.uniform(3.0, 10.0)),
+        angle_deg=float(rng.uniform(-90.0, 90.0)),
+        material=material,  # type: ignore[arg-type]
+        seed=int(rng.integers(1 << 30)),
+        profile=str(rng.choice(["crowned", "flat", "elliptical"])),  # type: ignore[arg-type]
+        fill=float(1.0 - gap),
+        boundary=str(rng.choice(["dark", "soft", "sharp"])),  # type: ignore[arg-type]
+        system_gain=tuple(float(g) for g in gains) if n > 1 else None,
+        streaks=float(rng.uniform(0.01, 0.12)),
+        crimp=float(rng.uniform(0.0, 0.5)) if family not in ("ud", "ncf") else 0.0,
+        stitch=stitch,  # type: ignore[arg-type]
+        stitch_mm=float(rng.uniform(4.0, 10.0)),
+        stitch_angle_deg=float(rng.choice([90.0, 45.0, -45.0])) if family == "ud" else 45.0,
+        sheen=float(rng.uniform(0.0, 0.3)) if material == "carbon" else None,
+    )
+    light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
+    imaging = Imaging(
+        blur_px=float(rng.uniform(0.4, 1.0)),
+        color_sigma=float(rng.uniform(1.0, 5.0)),
+        jpeg_quality=int(rng.integers(60, 95)) if rng.random() < 0.5 else None,
+        gradient=float(rng.uniform(0.0, 0.4)),
+        gradient_deg=float(rng.uniform(0.0, 360.0)),
+        light=tuple(float(v) for v in light / np.linalg.norm(light)),
+    )
+    return spec, imaging
+
+
+def degrade(frame: Frame, imaging: Imaging) -> Frame:
+    """A frame with ``imaging``'s lighting gradient and JPEG compression applied to its colour (the blur
+    and the noise come with the render: :meth:`Imaging.noise`)."""
+    rgb = frame.color.astype(np.float32)
+    h, w = rgb.shape[:2]
+    if imaging.gradient > 0:
+        th = math.radians(imaging.gradient_deg)
+        rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+        ramp = ((cols - w / 2.0) * math.cos(th) + (rows - h / 2.0) * math.sin(th)) / max(w, h)
+        rgb *= (1.0 + imaging.gradient * ramp)[..., None]
+    out = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    if imaging.jpeg_quality is not None:
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(imaging.jpeg_quality)])
+        if ok:
+            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return dataclasses.replace(frame, color=out)

@@ -124,7 +124,10 @@ def test_the_json_output_lists_every_element():
     doc = r.to_json()
     assert doc["elements"] == len(r.results) == 80 and doc["evaluated"] == len(r.evaluated)
     first = doc["results"][0]
-    assert set(first) == {"id", "x", "y", "z", "n_systems", "angles_deg", "rank", "confidence"}
+    assert set(first) == {"id", "x", "y", "z", "n_systems", "angles_deg", "rank", "confidence", "spacing_mm"}
+    assert doc["method"] == "lattice" and first["spacing_mm"] == pytest.approx(1.6, rel=0.08)  # the stripes' period
+    hog = inspect_fibre([f], ([-50, -40, -5], [50, 40, 5]), method="hog").to_json()
+    assert hog["method"] == "hog" and set(hog["results"][0]) == set(first) - {"spacing_mm"}
     assert all(abs(a + 45.0) < 1.5 for e in doc["results"] if e["rank"] == "good" for a in e["angles_deg"])
     with pytest.raises(VisionError, match="no frames"):
         inspect_fibre([])
