@@ -183,6 +183,8 @@ def restore_world(run_dir: Path, data: dict, loaded: LoadedRecipe, info: dict) -
         ref = build_sim(loaded, int(info.get("seed", 0)), FaultPlan.parse(info.get("faults") or [])).to_json()
     except (ValueError, KeyError, SceneError) as exc:
         raise RunError(f"{run_dir}: the recipe's sim world cannot be built ({type(exc).__name__}: {exc})") from None
+    if isinstance(data, dict) and "cam_mounts" not in data and ref["cam_mounts"] == {}:
+        data = {**data, "cam_mounts": {}}  # a world of one camera checkpointed before cells had several
     problem = _shape_problem(data, ref, "world")
     if problem:
         raise RunError(f"{run_dir}: damaged checkpoint: its sim world ({problem[:200]})")

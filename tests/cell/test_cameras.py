@@ -274,3 +274,23 @@ def test_the_world_has_a_mounting_for_each_camera_on_the_robot():
         moved, turned = pose_difference(w.cam_mounts["print_cam"], nominal)
         assert moved == pytest.approx(1.5, abs=1e-6) and turned == pytest.approx(0.5, abs=1e-3)
     assert not np.allclose(w1.cam_mounts["print_cam"], w2.cam_mounts["print_cam"])
+
+
+@pytest.mark.slow
+def test_a_run_checkpointed_before_cameras_resumes_with_its_calibration(tmp_path):
+    r = run_recipe(DATA / "mini_panel.yaml", sim=True, seed=3, runs_root=tmp_path, faults=["robot_disconnect@12"])
+    assert r.state == "Fault"
+    run = Path(r.summary["run_dir"])
+    ckpt = json.loads((run / "checkpoint.json").read_text())
+    cal = ckpt["progress"].pop("calibrations")["camera"]
+    # as the checkpoint of a cell of one camera was written before cells could have several
+    ckpt["progress"] |= {"T_flange_cam": cal["T_flange_cam"], "calibrated_picks": cal["picks"], "calibrated_task": 0}
+    del ckpt["world"]["cam_mounts"]
+    (run / "checkpoint.json").write_text(json.dumps(ckpt))
+    again = resume_run(run)
+    assert again.state == "Done" and again.summary["sim_truth"]["missing"] == []
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    # task 0 was calibrated before the fault: the resumed attempt calibrates only for task 1 (every: task)
+    assert len([e for e in events if e["event"] == "calibrated"]) == 2
+    after = json.loads((run / "checkpoint.json").read_text())["progress"]["calibrations"]
+    assert set(after) == {"camera"} and after["camera"]["task"] == 1
