@@ -20,6 +20,7 @@ from drivers.world.truth import inspection_truth, print_truth, sim_truth
 from drivers.world.world import SimWorld
 from recipes.loader import LoadedRecipe
 from states.context import Progress, RunContext
+from states.print_ import alignment_report
 
 
 def planned_parts(loaded: LoadedRecipe, progress: Progress) -> int:
@@ -120,8 +121,19 @@ def summarise(
         summary["cameras"] = {n: c.name for n, c in ctx.cameras.items()}
     if resumed is not None:
         summary["resumed"] = {"from_state": resumed.from_state, "earlier_faults": list(progress.faults[:earlier])}
+    if ctx.print_job is not None and ctx.print_report is not None:
+        # what the alignment check measured (also in the report the checkpoint carries to a resumed run)
+        ctx.print_report["alignment"] = alignment_report(ctx.print_job)
     if ctx.print_report is not None:
         summary["print"] = ctx.print_report
+    elif ctx.print_job is not None:
+        # a print stopped before its inspection: what it did, and what the alignment check measured
+        job = ctx.print_job
+        summary["print"] = {
+            "moves": job.moves,
+            "extruded_mm": round(job.extruded_mm, 1),
+            "alignment": alignment_report(job),
+        }
     if ctx.inspection_reports:
         summary["inspections"] = sorted(ctx.inspection_reports, key=lambda r: r["task"])
     if world is not None:
@@ -143,7 +155,7 @@ def _sim_truth(ctx: RunContext, world: SimWorld, summary: dict, earlier: dict) -
         truth["print"] = pt
         truth["map"] = {k: pt["map"][k] for k in ("accuracy", "sensitivity", "specificity")}
         truth["line_width_mm_mean"] = pt["line_width_mm_mean"]
-        if "print" in summary:
+        if "intersections" in summary.get("print", {}):
             summary["print"]["intersections"]["within_1mm"] = pt["found_within_1mm"]
     inspections = dict(earlier.get("inspections", {}))
     if ctx.inspection_results:

@@ -6,10 +6,14 @@ Decisions taken on what the map shows (the paper's future work and its alignment
   camera's view ahead of the nozzle along each segment: what the nozzle is about to cross has been seen.
 - **Pressing at crossings.** Before a planned crossing of an earlier line, the line is found in the map
   along the path, and the pressing motion is done where it is seen, not where it was planned.
-- **Alignment.** After every move the newest image is registered against the planned coverage of what
-  has been printed; an offset or rotation past the task's limits, seen twice running, aborts to Fault
-  telling the operator (``abort``), or (``correct``) moves the bed frame by it, so the rest of the
-  toolpath lands where it belongs and the map stays in the bed's frame.
+- **Alignment.** After every move the newest image is registered against the plan of the material laid
+  before the last ``RECENT_MM`` of path (that lies where it was planned whatever the bed did before it, and
+  would outvote the older material), keeping only the directions the material in view pins (a straight line
+  across itself; its ends, turns and crossings along it too). An offset or rotation past the task's limits,
+  seen by two checks running that pin it and agree, aborts to Fault telling the operator (``abort``) the move
+  it was first seen at and the last check that agreed (after which the bed moved), or (``correct``) moves the
+  bed frame by it, so the rest of the toolpath lands where the material laid before the move now lies and
+  the map stays in the bed's frame. :func:`alignment_report` is what the summary says of it.
 
 The map, with the survey's pre-existing material left out, is saved after each layer and at the end.
 """
@@ -26,10 +30,16 @@ from states.context import RoutineError, RunContext
 from states.triggers import Trigger
 from vision.deposit_map import DepositMap, GridSpec, SegmentParams
 from vision.poses import invert, make_pose, pose_from_xyzrpy
-from vision.print_quality import Alignment, find_crossing, rasterise, register
+from vision.print_quality import capsules, find_crossing, rasterise, register_pinned
 from vision.segments import intersect
 
 SURVEY_STEP = 0.8  # survey images overlap by 20 %
+#: mm of bead edge across a direction for a view to pin the offset along it: one end of a 2.5 mm bead gives about 1.8
+MIN_EDGE_MM = 1.2
+#: how much shorter than its nozzle path plus half its width the camera sees a bead's end (blur, median filter)
+END_SHORT_MM = 0.2
+#: the beads laid over this much of the path before a check are left out of it (they lie where they were planned)
+RECENT_MM = 40.0
 
 
 @dataclass
@@ -62,11 +72,26 @@ class PrintJob:
     path_mm: float = 0.0
     action: str = "none"
     z_cam: float = 187.0
-    over_limit: int = 0
-    last_good_move: int = 0  # the last move whose alignment check was within the limits
-    reference_from_move: int = 0  # the alignment reference holds what was printed from this move on
-    corrected: np.ndarray = field(default_factory=lambda: np.zeros(3))  # dx, dy (mm), rotation (deg)
+    over_limit: int = 0  # checks running that saw the candidate shift
+    candidate: dict | None = None  # the check that first saw an offset past the limits, not yet confirmed
+    streak: list[dict] = field(default_factory=list)  # the checks that saw it
+    agreed: list[dict] = field(default_factory=list)  # the checks within the limits
+    shifts: list[dict] = field(default_factory=list)  # the shifts confirmed: offset, turn, first seen, after
+    reference_from_move: int = 0  # the last correction's move
+    corrected_T: np.ndarray = field(default_factory=lambda: np.eye(4))  # all corrections of the bed frame
     corrected_at_move: int | None = None
+    off_plan: np.ndarray | None = None  # cells of material laid between a shift and its correction
+    recent: list[tuple[float, np.ndarray]] = field(default_factory=list)  # the last beads: length, their cells
+
+    def __post_init__(self) -> None:
+        if self.off_plan is None:
+            self.off_plan = np.zeros(self.dmap.grid.shape, bool)
+
+    @property
+    def corrected(self) -> np.ndarray:
+        """All the corrections of the bed frame: dx, dy (mm), rotation (deg)."""
+        T = self.corrected_T
+        return np.array([T[0, 3], T[1, 3], np.degrees(np.arctan2(T[1, 0], T[0, 0]))])
 
 
 def _segment_params(task: PrintTask) -> SegmentParams:
@@ -146,67 +171,219 @@ def _survey(ctx: RunContext, job: PrintJob, z_cam: float) -> None:
     ctx.event("surveyed", images=n, pre_existing_mm2=round(float(job.pre_existing.sum()) * job.dmap.grid.cell_mm**2, 1))
 
 
-def _check_alignment(ctx: RunContext, job: PrintJob) -> bool:
-    """Register the newest image against the plan; abort, or correct the bed frame (returns True then)."""
+def _info_along(record: dict, u: np.ndarray) -> float:
+    """How many mm of bead edge a check's view had across direction ``u`` (bed x-y, unit): what it tells of an
+    offset along ``u``."""
+    J = np.asarray(record["info_mm"], float)
+    return float(u @ J @ u)
+
+
+def _past(job: PrintJob, dx: float, dy: float, rotation: float) -> bool:
+    lim = job.task.misalignment
+    return bool(np.hypot(dx, dy) > lim.max_offset_mm or abs(rotation) > lim.max_rotation_deg)
+
+
+def _says_about(record: dict, candidate: dict | None, min_edge_mm: float) -> bool:
+    """Whether a check's view tells anything about the candidate shift: it pins the shift's direction (any
+    direction when the candidate is only a turn, or there is none)."""
+    if candidate is None:
+        return bool(record["pinned"][0] or record["pinned"][1])
+    d = np.array([candidate["dx_mm"], candidate["dy_mm"]])
+    n = float(np.linalg.norm(d))
+    if n < 0.3:
+        return True
+    return _info_along(record, d / n) >= min_edge_mm
+
+
+def _check_alignment(ctx: RunContext, job: PrintJob, unseen: np.ndarray | None = None) -> bool:
+    """Register the newest image against the plan of what was laid before (``unseen``: the cells of the newest
+    beads and of material off the plan, with the search's margin, left out) keeping only what it pins; abort, or
+    correct the bed frame (returns True then), once two checks running that pin it see the same offset past
+    the limits."""
     lim = job.task.misalignment
     obs = job.dmap.last
     if obs is None or not job.printed:
         return False
-    a = register(obs, job.planned, job.dmap.grid, ignore=job.pre_existing)
-    if a is None:
+    a = register_pinned(
+        obs, job.planned, job.dmap.grid, unseen=unseen, clutter=job.pre_existing, min_edge_mm=MIN_EDGE_MM
+    )
+    if a is None or not any(a.pinned):
         return False
+    J = a.axes @ np.diag(a.pins_mm) @ a.axes.T
     record = {
         "move": job.moves,
         "dx_mm": round(a.dx_mm, 3),
         "dy_mm": round(a.dy_mm, 3),
         "rotation_deg": round(a.rotation_deg, 3),
         "constrained": list(a.constrained),
+        "pinned": list(a.pinned),
+        "info_mm": [[round(float(v), 2) for v in row] for row in J],
+        "centre_xy": [round(v, 2) for v in a.centre_xy],
+        "turn_pin_mm3": round(a.turn_pin_mm3),
         "score": round(a.score, 3),
     }
     job.alignments.append(record)
-    past = a.offset_mm > lim.max_offset_mm or abs(a.rotation_deg) > lim.max_rotation_deg
+    past = _past(job, a.dx_mm, a.dy_mm, a.rotation_deg)
+    cand = job.candidate
     if not past:
-        job.last_good_move = job.moves
-    prev = job.alignments[-2] if len(job.alignments) > 1 else None
-    agrees = prev is not None and (
-        np.hypot(prev["dx_mm"] - a.dx_mm, prev["dy_mm"] - a.dy_mm) < 0.7
-        and abs(prev["rotation_deg"] - a.rotation_deg) < 0.7
-    )
-    # past a limit twice running, with the two estimates agreeing: a misalignment, not a bad view
-    job.over_limit = job.over_limit + 1 if past and (job.over_limit == 0 or agrees) else (1 if past else 0)
+        if cand is None or _says_about(record, cand, MIN_EDGE_MM):
+            job.candidate, job.over_limit = None, 0
+            job.agreed.append(record)
+        return False
+    if cand is not None:
+        agrees = (
+            np.hypot(cand["dx_mm"] - a.dx_mm, cand["dy_mm"] - a.dy_mm) < 0.7
+            and abs(cand["rotation_deg"] - a.rotation_deg) < 0.7
+        )
+    else:
+        agrees = False
+    if agrees:
+        job.over_limit += 1
+        job.streak.append(record)
+    else:
+        # past a limit, not (yet) confirmed: the candidate of a shift, first seen now
+        job.candidate, job.over_limit, job.streak = record, 1, [record]
     if job.over_limit < 2:
         return False
+    # past a limit twice running, the two estimates agreeing: the bed has moved, not a bad view
+    seen = {
+        "dx_mm": float(np.mean([r["dx_mm"] for r in job.streak])),
+        "dy_mm": float(np.mean([r["dy_mm"] for r in job.streak])),
+        "rotation_deg": float(np.mean([r["rotation_deg"] for r in job.streak])),
+        "centre_xy": job.streak[-1]["centre_xy"],
+    }
+    detected_at = job.streak[0]["move"]
+    after = _happened_after(job, seen, detected_at)
+    job.shifts.append({**seen, "detected_at_move": detected_at, "happened_after_move": after, "move": job.moves})
     if lim.action == "abort":
         job.action = "abort"
-        ctx.event("misaligned", action="abort", **record)
+        ctx.event("misaligned", action="abort", detected_at_move=detected_at, happened_after_move=after, **record)
+        off = float(np.hypot(seen["dx_mm"], seen["dy_mm"]))
         raise RoutineError(
-            f"the print is misaligned: it is seen {a.offset_mm:.1f} mm ({a.dx_mm:+.1f}, {a.dy_mm:+.1f}) and "
-            f"{a.rotation_deg:+.1f} deg from the plan (limits {lim.max_offset_mm} mm, {lim.max_rotation_deg} deg) "
-            f"after move {job.moves}: check that the bed and the print are fixed, then resume or restart"
+            f"the print is misaligned: it is seen {off:.1f} mm ({seen['dx_mm']:+.1f}, {seen['dy_mm']:+.1f}) and "
+            f"{seen['rotation_deg']:+.1f} deg from the plan (limits {lim.max_offset_mm} mm, {lim.max_rotation_deg} "
+            f"deg), first at move {detected_at}, the bed moving after move {after}, seen again at move {job.moves}: "
+            "check that the bed and the print are fixed, then resume or restart"
         )
-    _correct(job, a)
+    _correct(job, seen, after)
     job.corrected_at_move = job.moves
     job.action = "correct"
-    job.over_limit = 0
-    ctx.event("misaligned", action="correct", **record)
+    job.candidate, job.over_limit, job.streak = None, 0, []
+    ctx.event("misaligned", action="correct", detected_at_move=detected_at, happened_after_move=after, **record)
     return True
 
 
-def _correct(job: PrintJob, a: Alignment) -> None:
-    """The bed (and the print on it) has moved by ``a``: move the bed frame the controller uses."""
-    th = np.radians(a.rotation_deg)
+def _happened_after(job: PrintJob, seen: dict, detected_at: int) -> int:
+    """The last check before ``detected_at`` that pinned the shift's direction and agreed with the plan: the bed
+    moved after it (0: before any check could tell)."""
+    for r in reversed(job.agreed):
+        if r["move"] < detected_at and _says_about(r, seen, MIN_EDGE_MM):
+            return int(r["move"])
+    return max(job.reference_from_move, 0)
+
+
+def _correct(job: PrintJob, seen: dict, after: int) -> None:
+    """The bed (and the print on it) has moved by ``seen`` (an offset of the material at ``centre_xy`` and a turn
+    about it): move the bed frame the controller uses, so the rest is printed where the material laid before
+    the move now lies."""
+    th = np.radians(seen["rotation_deg"])
     c, s = np.cos(th), np.sin(th)
-    T = make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), [a.dx_mm, a.dy_mm, 0.0])
+    R = np.array([[c, -s], [s, c]])
+    centre = np.asarray(seen["centre_xy"], float)
+    t = centre + np.array([seen["dx_mm"], seen["dy_mm"]]) - R @ centre
+    T = make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), [t[0], t[1], 0.0])
     job.T_base_bed = job.T_base_bed @ T
     job.dmap.T_base_bed = job.T_base_bed
-    job.corrected += [a.dx_mm, a.dy_mm, a.rotation_deg]
+    job.corrected_T = job.corrected_T @ T
     # the map was fused in the old frame: move what it holds into the new one
     job.dmap.transform_cells(invert(T))
     job.pre_existing = job.dmap.transform_array(job.pre_existing, invert(T))
-    # the alignment reference starts again from what is printed from now on: material laid between the bed
-    # moving and this correction sits off the plan in the new frame, and must not be taken for a new shift
+    # the alignment reference holds what lies where it was planned in the new frame: what was laid before the
+    # bed moved, and what is printed from now on; what was laid in between (after ``after``) lies off the plan
+    # and is left out, so as not to be taken for a new shift
+    grid, w = job.dmap.grid, job.task.bead_width_mm
+    before = [(p, q) for p, q, _li, mv in job.printed if mv <= after]
+    job.planned = capsules(grid, before, w, end_mm=w / 2 - END_SHORT_MM)
+    between = [(p, q) for p, q, _li, mv in job.printed if mv > after]
+    if between:
+        job.off_plan |= rasterise(grid, between, w + 2.0 * float(np.hypot(t[0], t[1])) + 2.0) > 0
     job.reference_from_move = job.moves
-    job.planned = np.zeros_like(job.planned)
+    job.recent = []
+
+
+def alignment_report(job: PrintJob) -> dict:
+    """What the alignment check measured, for the summary: the bed's offset from the plan (what was corrected,
+    or the shift that stopped the print, or the offset seen most consistently below the limits), the turn,
+    the action taken, the checks made, the move a shift was first seen at and the move it happened after
+    (null where none was seen), and what was corrected (dx, dy mm, deg)."""
+    T = job.corrected_T
+    corrected = [float(T[0, 3]), float(T[1, 3]), float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))]
+    shift = job.shifts[-1] if job.shifts else None
+    if job.action == "abort" and shift is not None:
+        dx, dy, rot = shift["dx_mm"], shift["dy_mm"], shift["rotation_deg"]
+    elif job.action == "correct":
+        # the shift corrected, and whatever is still seen on top of it
+        dx, dy, rot = corrected
+        res = _consistent_offset(job.alignments, job.corrected_at_move or 0)
+        if res is not None:
+            dx, dy, rot = dx + res[0], dy + res[1], rot + res[2]
+    else:
+        res = _consistent_offset(job.alignments, 0)
+        dx, dy, rot = res if res is not None else (0.0, 0.0, 0.0)
+    below = _sub_limit_shift(job) if job.action == "none" else None
+    first = shift if shift is not None else below
+    return {
+        "offset_mm": round(float(np.hypot(dx, dy)), 3),
+        "offset_xy_mm": [round(float(dx), 3), round(float(dy), 3)],
+        "rotation_deg": round(float(rot), 3),
+        "action": job.action,
+        "checks": len(job.alignments),
+        "detected_at_move": first["detected_at_move"] if first is not None else None,
+        "happened_after_move": first["happened_after_move"] if first is not None else None,
+        "corrected": [round(v, 3) for v in corrected] if job.action == "correct" else None,
+    }
+
+
+def _consistent_offset(records: list[dict], after_move: int, run: int = 3) -> tuple[float, float, float] | None:
+    """The offset seen by the most checks (after move ``after_move``) of the runs of ``run`` or more checks in a
+    row that pin both directions and agree within 0.5 mm: the median of each run, the largest in size taken
+    when one is off zero by more than the noise (0.5 mm); ``None`` when no check pinned both directions."""
+    both = [r for r in records if r["move"] > after_move and all(r["pinned"])]
+    if not both:
+        return None
+    runs, cur = [], [both[0]]
+    for r in both[1:]:
+        if np.hypot(r["dx_mm"] - cur[-1]["dx_mm"], r["dy_mm"] - cur[-1]["dy_mm"]) < 0.5:
+            cur.append(r)
+        else:
+            runs.append(cur)
+            cur = [r]
+    runs.append(cur)
+
+    def med(rs):
+        return tuple(float(np.median([r[k] for r in rs])) for k in ("dx_mm", "dy_mm", "rotation_deg"))
+
+    off = [med(rs) for rs in runs if len(rs) >= run and np.hypot(*med(rs)[:2]) > 0.5]
+    if off:
+        return max(off, key=lambda m: np.hypot(m[0], m[1]))
+    return med(both)
+
+
+def _sub_limit_shift(job: PrintJob) -> dict | None:
+    """A shift below the limits, seen consistently (:func:`_consistent_offset` off zero): the first check of the
+    run that saw it, and the last agreeing check before."""
+    res = _consistent_offset(job.alignments, 0)
+    if res is None or np.hypot(res[0], res[1]) <= 0.5:
+        return None
+    near = [r for r in job.alignments if all(r["pinned"]) and np.hypot(r["dx_mm"] - res[0], r["dy_mm"] - res[1]) < 0.5]
+    first = near[0]["move"]
+    seen = {"dx_mm": res[0], "dy_mm": res[1], "rotation_deg": res[2]}
+    before = [
+        r["move"]
+        for r in job.alignments
+        if r["move"] < first and np.hypot(r["dx_mm"], r["dy_mm"]) < 0.3 and _says_about(r, seen, MIN_EDGE_MM)
+    ]
+    return {"detected_at_move": first, "happened_after_move": before[-1] if before else 0}
 
 
 def _capture_and_fuse(ctx: RunContext, job: PrintJob) -> None:
@@ -286,13 +463,25 @@ def _print_move(
     p = _press_crossings(ctx, job, p, q, seg, yaw, li)
     _move(ctx, job, q, yaw, True, li)
     job.printed.append((p.copy(), q.copy(), li, job.moves))
-    job.planned = np.maximum(job.planned, rasterise(grid, [(p, q)], task.bead_width_mm))
+    newest = capsules(grid, [(p, q)], task.bead_width_mm, end_mm=task.bead_width_mm / 2 - END_SHORT_MM)
     # the prediction step of the Bayes filter: material was just laid here, so what the map knew
     # of these cells (free, seen before the nozzle came) no longer holds; they start again at 0.5
     wide = rasterise(grid, [(p, q)], task.bead_width_mm + 2.0) > 0
     job.dmap.logodds[wide] = np.maximum(job.dmap.logodds[wide], 0.0)
     _capture_and_fuse(ctx, job)
-    if _check_alignment(ctx, job):
+    # the older material is registered apart from the beads laid over the last RECENT_MM of path: a bed that
+    # moved before them shows in the older material alone (they lie where they were planned, whatever happened
+    # before), and they must not outvote it
+    job.recent.append((float(np.linalg.norm(q[:2] - p[:2])), wide))
+    while len(job.recent) > 1 and sum(length for length, _ in job.recent[1:]) >= RECENT_MM:
+        job.recent.pop(0)
+    unseen = job.off_plan.copy()
+    for _length, band in job.recent:
+        unseen |= band
+    corrected = _check_alignment(ctx, job, unseen)
+    if not corrected:
+        job.planned = np.maximum(job.planned, newest)
+    if corrected:
         # the bed frame moved: lift, go to where this point really is now, and carry on from there
         lift = np.array([0.0, 0.0, 2.0])
         ctx.approach(ctx.robot.tcp_pose() @ make_pose(np.eye(3), -lift))

@@ -4,8 +4,8 @@ Ground truth stays here; the controller sees the bed only through the camera ima
 
 - :class:`PrintBed`: a blue bed (as in the paper) in the base frame, with two coverage rasters at
   0.1 mm: the print deposited in this run and leftover filament strands from earlier prints (the
-  paper could not tell them from the print: same filament, same colour). The bed can be shifted
-  (``bed_shift``), and everything on it moves with it.
+  paper could not tell them from the print: same filament, same colour). The bed can be shifted and
+  turned (``bed_shift``; the turn about base z through the bed's centre), and everything on it moves with it.
 - :meth:`PrintBed.deposit` lays a bead along a straight nozzle path: its width follows from the
   filament fed per mm of path (the bead's cross-section is the filament's, ``pi d^2 / 4``, spread
   over ``bead_height_mm``), varies along the path (``width_noise``), has under-extrusion gaps
@@ -46,7 +46,8 @@ class Bead:
 
 @dataclass
 class PrintBed:
-    """The bed (see the module docstring). ``T_base_bed``: nominal pose; ``shift_mm``: how far it has moved."""
+    """The bed (see the module docstring). ``T_base_bed``: nominal pose; ``shift_mm``: how far it has moved (base
+    x-y) and ``rotation_deg`` how far it has turned (about base z through its nominal centre, before the shift)."""
 
     T_base_bed: np.ndarray
     size_mm: tuple[float, float] = (400.0, 300.0)
@@ -57,6 +58,7 @@ class PrintBed:
     drift_mm_per_m: float = 0.0
     seed: int = 0
     shift_mm: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    rotation_deg: float = 0.0
     beads: list[Bead] = field(default_factory=list)
     extruded_path_mm: float = 0.0
     leftovers: int = 0  # strands of earlier prints laid by add_leftovers
@@ -85,6 +87,7 @@ class PrintBed:
             "drift_mm_per_m": self.drift_mm_per_m,
             "seed": self.seed,
             "shift_mm": self.shift_mm.tolist(),
+            "rotation_deg": self.rotation_deg,
             "extruded_path_mm": self.extruded_path_mm,
             "leftovers": self.leftovers,
             "beads": [asdict(b) for b in self.beads],
@@ -102,6 +105,7 @@ class PrintBed:
             bed._capsule(bed.new, np.array(bead.p0), np.array(bead.p1), bead.width_mm)
             bed.beads.append(bead)
         bed.shift_mm = np.array(d["shift_mm"], float)
+        bed.rotation_deg = float(d.get("rotation_deg", 0.0))
         bed.extruded_path_mm = d["extruded_path_mm"]
         bed._drift = d["drift"]
         bed._rng.bit_generator.state = d["rng"]
@@ -109,8 +113,18 @@ class PrintBed:
 
     # -- frames ------------------------------------------------------------------------------------
     def T_base_bed_actual(self) -> np.ndarray:
-        """Where the bed really is (nominal pose moved by ``shift_mm`` in the base x-y)."""
+        """Where the bed really is: the nominal pose turned by ``rotation_deg`` about base z through the bed's
+        nominal centre, then moved by ``shift_mm`` in the base x-y."""
         T = self.T_base_bed.copy()
+        if self.rotation_deg:
+            th = np.radians(self.rotation_deg)
+            c, s = np.cos(th), np.sin(th)
+            R = np.array([[c, -s], [s, c]])
+            centre = (self.T_base_bed @ np.array([self.size_mm[0] / 2, self.size_mm[1] / 2, 0.0, 1.0]))[:2]
+            M = np.eye(4)
+            M[:2, :2] = R
+            M[:2, 3] = centre - R @ centre
+            T = M @ T
         T[:2, 3] += self.shift_mm
         return T
 
@@ -199,9 +213,16 @@ class PrintBed:
                 self._capsule(self.old, p, q, w)
                 p = q
 
-    def shift(self, dx_mm: float, dy_mm: float = 0.0) -> None:
-        """The bed moves (everything on it moves with it)."""
-        self.shift_mm = self.shift_mm + np.array([dx_mm, dy_mm])
+    def shift(self, dx_mm, dy_mm: float = 0.0, rotation_deg: float = 0.0) -> None:
+        """The bed moves by (dx, dy) in base x-y and turns by ``rotation_deg`` about base z through its centre
+        (everything on it moves with it). ``dx_mm`` may be the whole motion, (dx, dy, deg), as a
+        ``bed_shift=DX,DY,DEG`` fault gives it."""
+        if np.ndim(dx_mm) == 1:
+            dx_mm, dy_mm, rotation_deg = (float(v) for v in dx_mm)
+        # a turn about the centre where the bed is now, then the move: the centre it turns about moves with
+        # the shift, so the turns add up and so do the moves
+        self.rotation_deg = self.rotation_deg + float(rotation_deg)
+        self.shift_mm = self.shift_mm + np.array([dx_mm, dy_mm], float)
 
     # -- what a camera sees -------------------------------------------------------------------------
     def _lighting(self) -> np.ndarray:

@@ -12,6 +12,8 @@ Written on the command line as ``--fault NAME[=VALUE][@N]`` (repeatable). ``@N``
 In a printing cell ``@N`` is the N-th extruding move (default 100):
 
 - ``bed_shift[=MM][@N]``: the bed, and everything on it, moves MM (default 3) along base x after move N;
+  ``bed_shift=DX,DY,DEG[@N]``: it moves DX, DY (mm, base x and y) and turns DEG (degrees, counter-clockwise
+  about base z through the bed's centre) after move N;
 - ``under_extrusion[=FRACTION][@N]``: from move N on, FRACTION (default 0.5) of the filament fed is missing;
 - ``extruder_disconnect[@N]``: the link to the extruder board drops at move N;
 - ``thermal_runaway[@N]``: the board halts with a thermal runaway at move N.
@@ -49,6 +51,9 @@ DEFAULT_AT = {
 #: The faults whose VALUE is a COUNT (of captures, of grasp attempts): a whole number from 1.
 COUNTED = ("missed_detection", "no_grip")
 _RX = re.compile(r"^(?P<name>[a-z_]+)(?:=(?P<value>[0-9]+(?:\.[0-9]+)?))?(?:@(?P<at>[0-9]+))?$")
+_NUM = r"[+-]?[0-9]+(?:\.[0-9]+)?"
+#: ``bed_shift=DX,DY,DEG[@N]``: a move and a turn of the bed
+_RX_BED = re.compile(rf"^bed_shift=(?P<dx>{_NUM}),(?P<dy>{_NUM}),(?P<deg>{_NUM})(?:@(?P<at>[0-9]+))?$")
 
 
 class FaultSpecError(CellError):
@@ -57,12 +62,16 @@ class FaultSpecError(CellError):
 
 @dataclass
 class Fault:
+    """One fault; ``value`` is a number, or for ``bed_shift=DX,DY,DEG`` the tuple (dx mm, dy mm, deg)."""
+
     name: str
-    value: float
+    value: float | tuple[float, float, float]
     at: int
     fired: bool = False
 
     def spec(self) -> str:
+        if isinstance(self.value, tuple):
+            return f"{self.name}={','.join(f'{v:g}' for v in self.value)}@{self.at}"
         return f"{self.name}={self.value:g}@{self.at}"
 
 
@@ -76,6 +85,13 @@ class FaultPlan:
     def parse(cls, specs: list[str] | None) -> FaultPlan:
         out = []
         for spec in specs or []:
+            mb = _RX_BED.match(spec.strip())
+            if mb:
+                at = int(mb["at"]) if mb["at"] else DEFAULT_AT["bed_shift"]
+                if at < 1:
+                    raise FaultSpecError(f"--fault {spec!r}: @N counts from 1")
+                out.append(Fault("bed_shift", (float(mb["dx"]), float(mb["dy"]), float(mb["deg"])), at))
+                continue
             m = _RX.match(spec.strip())
             if not m or m["name"] not in KNOWN:
                 raise FaultSpecError(
@@ -100,8 +116,14 @@ class FaultPlan:
         return None
 
     def to_json(self) -> list[dict]:
-        return [{"name": f.name, "value": f.value, "at": f.at, "fired": f.fired} for f in self.faults]
+        def value(v):
+            return list(v) if isinstance(v, tuple) else v
+
+        return [{"name": f.name, "value": value(f.value), "at": f.at, "fired": f.fired} for f in self.faults]
 
     @classmethod
     def from_json(cls, data: list[dict]) -> FaultPlan:
-        return cls([Fault(d["name"], float(d["value"]), int(d["at"]), bool(d["fired"])) for d in data])
+        def value(v):
+            return tuple(float(x) for x in v) if isinstance(v, list | tuple) else float(v)
+
+        return cls([Fault(d["name"], value(d["value"]), int(d["at"]), bool(d["fired"])) for d in data])

@@ -9,6 +9,16 @@ import yaml
 from cell.run import run_recipe
 
 MINI_PRINT = "tests/data/mini_print.yaml"
+ALIGNMENT_KEYS = {
+    "offset_mm",
+    "offset_xy_mm",
+    "rotation_deg",
+    "action",
+    "checks",
+    "detected_at_move",
+    "happened_after_move",
+    "corrected",
+}
 
 pytestmark = pytest.mark.slow  # every test here is, or reads, a whole dry run
 
@@ -34,7 +44,10 @@ def test_a_dry_run_maps_the_print_against_truth_and_finds_the_crossings(dry_run)
     assert x["within_1mm"] >= x["in_view"] - 1
     assert truth["crossing_error_mm"]["mean"] < 0.3
     assert abs(p["line_width_mm"]["measured_mean"] - truth["line_width_mm_mean"]) <= 0.1
-    assert p["alignment"]["action"] == "none"
+    a = p["alignment"]
+    assert set(a) == ALIGNMENT_KEYS
+    assert a["action"] == "none" and a["offset_mm"] <= 0.3 and a["checks"] > 20
+    assert a["detected_at_move"] is None and a["happened_after_move"] is None and a["corrected"] is None
     run_dir = Path(s["run_dir"])
     assert (run_dir / "maps" / "final.npy").is_file() and (run_dir / "maps" / "final.png").is_file()
     ev = _events(run_dir)
@@ -62,6 +75,36 @@ def test_a_3mm_bed_shift_aborts_to_fault_naming_the_offset(tmp_path):
     mis = next(e for e in ev if e["event"] == "misaligned")
     assert mis["dx_mm"] == pytest.approx(3.0, abs=0.5) and abs(mis["dy_mm"]) < 0.5
     assert any(e["event"] == "extruder_off" for e in ev)
+    # the summary says what was measured, though the print stopped before its inspection
+    a = r.summary["print"]["alignment"]
+    assert set(a) == ALIGNMENT_KEYS
+    assert a["action"] == "abort" and a["offset_mm"] == pytest.approx(3.0, abs=0.5) and a["corrected"] is None
+    assert a["offset_xy_mm"][0] == pytest.approx(3.0, abs=0.5) and abs(a["offset_xy_mm"][1]) < 0.5
+    # the bed moves after move 60's bead is laid, before its image: move 60 may see it already
+    assert a["happened_after_move"] <= 60 <= a["detected_at_move"] <= mis["move"]
+
+
+def test_a_shift_along_the_first_line_is_caught_where_its_start_comes_into_view(tmp_path):
+    """The bed moves along the first line while it is printed: all the camera sees of it for a while is a line
+    that pins nothing along itself, and the material laid since agrees with the plan; its start, seen again from
+    the line back, shows the shift."""
+    r = run_recipe(MINI_PRINT, sim=True, seed=1, faults=["bed_shift=3@5"], runs_root=tmp_path, frames="none")
+    assert r.state == "Fault", r.summary["print"]["alignment"]
+    a = r.summary["print"]["alignment"]
+    assert a["action"] == "abort" and a["offset_xy_mm"][0] == pytest.approx(3.0, abs=0.5)
+    assert abs(a["offset_xy_mm"][1]) < 0.5 and abs(a["rotation_deg"]) < 0.5
+    assert a["happened_after_move"] < 5 < a["detected_at_move"]  # nothing older is in view before the line back
+
+
+def test_a_turn_of_the_bed_is_caught(tmp_path):
+    """2 deg about the bed's centre (200, 150): around this small print, 80 to 110 mm from it, that moves the
+    material about 3 mm, which the views it is seen in show as an offset (the turn itself is measured where a long
+    line is in view; bench/print_dry_run.py measures it on the example)."""
+    r = run_recipe(MINI_PRINT, sim=True, seed=0, faults=["bed_shift=0,0,2@20"], runs_root=tmp_path, frames="none")
+    assert r.state == "Fault"
+    a = r.summary["print"]["alignment"]
+    assert a["action"] == "abort" and (a["offset_mm"] > 1.5 or abs(a["rotation_deg"]) > 1.0)
+    assert a["happened_after_move"] <= 20 <= a["detected_at_move"]
 
 
 def test_a_3mm_bed_shift_is_corrected_and_the_rest_prints_where_it_belongs(tmp_path):
@@ -69,9 +112,14 @@ def test_a_3mm_bed_shift_is_corrected_and_the_rest_prints_where_it_belongs(tmp_p
     r = run_recipe(recipe, sim=True, seed=0, faults=["bed_shift=3@60"], runs_root=tmp_path, frames="none")
     assert r.state == "Done", r.summary["faults"]
     a = r.summary["print"]["alignment"]
+    assert set(a) == ALIGNMENT_KEYS
     assert a["action"] == "correct" and a["corrected"][0] == pytest.approx(3.0, abs=0.5)
-    after = r.summary["sim_truth"]["print"]["after_correction_error_mm"]
+    assert a["offset_mm"] == pytest.approx(3.0, abs=0.5) and a["happened_after_move"] <= 60 <= a["detected_at_move"]
+    truth = r.summary["sim_truth"]["print"]
+    after = truth["after_correction_error_mm"]
     assert after["beads"] > 10 and after["max"] < 0.5
+    # the line printed after the correction meets the lines laid before where they now lie
+    assert truth["crossing_error_mm"]["mean"] <= 0.5
 
 
 @pytest.mark.parametrize(
