@@ -40,6 +40,7 @@ from recipes.errors import RecipeError
 from recipes.loader import LoadedRecipe
 from states.context import Progress, RunContext
 from states.preflight import load_checked
+from states.print_ import job_file
 from vision.errors import CellError
 
 __all__ = ["RunError", "RunResult", "live_line", "resume_run", "run_recipe", "run_robot", "sim_context"]
@@ -348,11 +349,20 @@ def _resume(
     if problem:
         raise RunError(f"{run_dir}: damaged checkpoint (progress.{problem})")
     task = loaded.recipe.tasks[progress.task] if progress.task < len(loaded.recipe.tasks) else None
-    if task is not None and task.kind == "print":
+    if task is not None and task.kind == "print" and progress.task not in progress.printed_tasks:
         raise RunError(
             f"{run_dir}: it stopped in a print task, and a print cannot be continued from a checkpoint yet "
             "(the bead would restart mid-line): clear the bed and start a new run"
         )
+    lost_inspection = None
+    if task is not None and task.kind == "print" and progress.task not in progress.inspected_tasks:
+        # the print was made; its inspection is made from the print's kept state (states.print_.save_job)
+        carried = ckpt.get("carried")
+        if isinstance(carried, dict) and carried.get("print") is not None:
+            progress.inspected_tasks.append(progress.task)  # inspected (a checkpoint of before prints counted so)
+        elif not (run_dir / job_file(progress.task)).is_file():
+            progress.inspected_tasks.append(progress.task)
+            lost_inspection = f"task {progress.task}: the print's state was not kept (an older run): not inspected"
     recorded = parse_robot_url(info.get("robot", "sim"))
     url = parse_robot_url(robot_url) if robot_url else recorded
     if (url.kind == "sim") != (recorded.kind == "sim"):
@@ -370,6 +380,8 @@ def _resume(
     try:
         store = RunStore(run_dir, frames=info.get("frames", "decisions"), lock=lock)
         store.event("resume", from_state=ckpt["state"], placed=len(progress.placements), robot=str(url))
+        if lost_inspection is not None:
+            _showing_warnings(store.event)("print_not_inspected", warning=lost_inspection)
     except BaseException:
         close_devices(devices)
         raise

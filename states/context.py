@@ -94,7 +94,7 @@ class Progress:
     retries: int = 0
     faults: list[str] = field(default_factory=list)
     printed_tasks: list[int] = field(default_factory=list)  # print tasks finished
-    inspected_tasks: list[int] = field(default_factory=list)  # inspect tasks finished
+    inspected_tasks: list[int] = field(default_factory=list)  # inspections made: inspect tasks, and prints
     #: placements whose position Inspect could not measure (flagged by an ``inspect_unseen`` event)
     inspect_unseen: int = 0
     #: the irreversible act under way, committed before it is done and cleared once its outcome is recorded

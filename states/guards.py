@@ -51,15 +51,18 @@ def calibration_due(ctx: RunContext) -> bool:
 
 
 def task_is_print(ctx: RunContext) -> bool:
-    """The current task is a print (its work is done in Print)."""
+    """The current task is a print not yet made (its work is done in Print)."""
     task = ctx.task()
-    return task is not None and task.kind == "print"
+    return task is not None and task.kind == "print" and ctx.progress.task not in ctx.progress.printed_tasks
 
 
 def task_is_inspection(ctx: RunContext) -> bool:
-    """The current task is an inspection of its own, fibre or tape (its work is done in Inspect)."""
+    """The current task's work is done in Inspect: an inspection of its own (fibre or tape), or a print made and
+    not yet inspected (a run resumed after the print, before its inspection was reported)."""
     task = ctx.task()
-    return task is not None and task.kind == "inspect"
+    if task is None:
+        return False
+    return task.kind == "inspect" or (task.kind == "print" and ctx.progress.task in ctx.progress.printed_tasks)
 
 
 def task_is_pick_and_place(ctx: RunContext) -> bool:

@@ -16,7 +16,8 @@ def _next_open_task(ctx: RunContext) -> None:
     materials = {m.name: m for m in ctx.loaded.materials}
     while (task := ctx.task()) is not None:
         if task.kind in ("print", "inspect"):
-            if p.task not in (p.printed_tasks if task.kind == "print" else p.inspected_tasks):
+            # a print is done once printed and inspected; an inspection once made
+            if p.task not in p.inspected_tasks or (task.kind == "print" and p.task not in p.printed_tasks):
                 return
             ctx.event("task_done", task=p.task)
             p.task += 1

@@ -7,14 +7,20 @@ import itertools
 
 import numpy as np
 
-from states.context import RunContext
-from states.print_ import survey
+from states.context import RoutineError, RunContext
+from states.print_ import alignment_report, job_file, restore_job, survey
 from states.triggers import Trigger
 from vision.print_quality import line_width_mm
 
 
 def run(ctx: RunContext) -> Trigger:
     job = ctx.print_job
+    if job is None:  # a resumed run, stopped after the print and before this: the print's state as it was kept
+        if ctx.artifact_path is None:
+            raise RoutineError("the print's state was not kept: its inspection cannot be made")
+        task = ctx.task()
+        job = ctx.print_job = restore_job(ctx, task, ctx.artifact_path(job_file(ctx.progress.task)))
+        ctx.event("print_restored", moves=job.moves, crossings=len(job.crossings), checks=len(job.alignments))
     task = job.task
     # a last look at the whole print from above: the map then holds what was deposited everywhere,
     # including what the camera, looking ahead of the nozzle, saw only before it was printed
@@ -33,7 +39,6 @@ def run(ctx: RunContext) -> Trigger:
     region = job.dmap.observed()[ij0[0] : ij1[0], ij0[1] : ij1[1]]
     in_view = [c for c in job.crossings if c.in_view]
     found = [c for c in in_view if c.observed is not None]
-    last = job.alignments[-1] if job.alignments else None
     report = {
         "moves": job.moves,
         "extruded_mm": round(job.extruded_mm, 1),
@@ -48,14 +53,9 @@ def run(ctx: RunContext) -> Trigger:
             "final_survey_images": looks,
             "coverage": round(float(region.mean()), 4) if region.size else 0.0,
         },
-        "alignment": {
-            "offset_mm": round(float(np.hypot(last["dx_mm"], last["dy_mm"])), 3) if last else None,
-            "rotation_deg": last["rotation_deg"] if last else None,
-            "checks": len(job.alignments),
-            "action": job.action,
-            "corrected": [round(float(v), 3) for v in job.corrected],
-        },
+        "alignment": alignment_report(job),
     }
     ctx.print_report = report
     ctx.event("print_inspected", **report)
+    ctx.progress.inspected_tasks.append(ctx.progress.task)
     return Trigger.NEXT

@@ -20,7 +20,12 @@ The map, with the survey's pre-existing material left out, is saved after each l
 
 from __future__ import annotations
 
+import json
+import os
+import zipfile
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -535,5 +540,102 @@ def run(ctx: RunContext) -> Trigger:
     ctx.extruder.wait_idle()
     job.z_cam = z_cam + job.polylines[-1][-1, 2]
     ctx.event("printed", moves=job.moves, extruded_mm=round(job.extruded_mm, 1), path_mm=round(job.path_mm, 1))
+    save_job(ctx, job)  # before the print counts as done: a run stopped before its Inspect inspects from it
     ctx.progress.printed_tasks.append(ctx.progress.task)
     return Trigger.PRINTED
+
+
+def job_file(task: int) -> str:
+    """Where in the run folder a finished print's state is kept (:func:`save_job`)."""
+    return f"print/task{task}.npz"
+
+
+def _plain(v: Any) -> Any:
+    """``v`` with numpy's scalars and arrays as JSON's numbers, booleans and lists."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    return v
+
+
+def save_job(ctx: RunContext, job: PrintJob) -> None:
+    """Keep a finished print's state in the run (:func:`job_file`, written whole and synced): the map, what was
+    there before, the bed frame as corrected, the crossings and the alignment checks, which is what its
+    Inspect and the summary need. A run stopped after the print and before its inspection was reported is
+    resumed from it (:func:`restore_job`): the bead is on the bed, only the inspection is still to do."""
+    if ctx.artifact_path is None:
+        return
+    path = Path(ctx.artifact_path(job_file(ctx.progress.task)))
+    state = {
+        "moves": job.moves,
+        "extruded_mm": job.extruded_mm,
+        "path_mm": job.path_mm,
+        "action": job.action,
+        "z_cam": job.z_cam,
+        "images": job.dmap.images,
+        "crossings": [c.__dict__ for c in job.crossings],
+        "alignments": job.alignments,
+        "shifts": job.shifts,
+        "corrected_at_move": job.corrected_at_move,
+    }
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        np.savez(
+            f,
+            logodds=job.dmap.logodds,
+            pre_existing=job.pre_existing,
+            T_base_bed=job.T_base_bed,
+            corrected_T=job.corrected_T,
+            state=np.array(json.dumps(_plain(state))),
+        )
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def restore_job(ctx: RunContext, task: PrintTask, path: Path) -> PrintJob:
+    """The finished print's state :func:`save_job` kept at ``path``; ``RoutineError`` naming the file when it
+    is not one (unreadable, another print's, damaged)."""
+    job = _new_job(ctx, task)
+    shape = job.dmap.grid.shape
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            logodds, pre, T_bed, T_cor = z["logodds"], z["pre_existing"], z["T_base_bed"], z["corrected_T"]
+            state = json.loads(str(z["state"]))
+        ok = logodds.shape == shape and pre.shape == shape and pre.dtype == bool
+        ok = ok and T_bed.shape == (4, 4) and T_cor.shape == (4, 4) and bool(np.isfinite(logodds).all())
+        if not ok:
+            raise ValueError("not the map of this print's bed")
+        crossings = [
+            Crossing(
+                planned=tuple(c["planned"]),
+                line=int(c["line"]),
+                direction=tuple(c["direction"]),
+                in_view=bool(c["in_view"]),
+                observed=None if c["observed"] is None else tuple(c["observed"]),
+                pressed_at=None if c["pressed_at"] is None else tuple(c["pressed_at"]),
+            )
+            for c in state["crossings"]
+        ]
+        job.dmap.logodds[...] = logodds
+        job.dmap.images = int(state["images"])
+        job.pre_existing = pre.copy()
+        job.T_base_bed = T_bed.astype(float)
+        job.dmap.T_base_bed = job.T_base_bed
+        job.corrected_T = T_cor.astype(float)
+        job.crossings = crossings
+        job.alignments, job.shifts = list(state["alignments"]), list(state["shifts"])
+        job.moves, job.extruded_mm = int(state["moves"]), float(state["extruded_mm"])
+        job.path_mm = float(state["path_mm"])
+        job.action, job.z_cam = str(state["action"]), float(state["z_cam"])
+        job.corrected_at_move = state["corrected_at_move"]
+    except (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        raise RoutineError(f"{path}: the finished print's state cannot be read ({type(exc).__name__}: {exc})") from None
+    return job

@@ -172,3 +172,48 @@ def test_a_damaged_carried_record_is_refused_naming_it(case, data):
     progress = Progress(task=2, printed_tasks=[] if case == "a print not done" else [1], inspected_tasks=[2])
     with pytest.raises(RunError, match=r"damaged checkpoint \(carried"):
         restore_carried(Path("/runs/x"), data, progress, load_recipe(DEMO))
+
+
+@pytest.mark.slow
+def test_a_disconnect_in_the_prints_inspection_resumes_to_done_and_inspects_the_print(
+    dry_run, tmp_path, capsys, monkeypatch
+):
+    # motion 88 is in the print's Inspect (its last survey): the print is made, its inspection not reported
+    rc, s = run_cli(
+        capsys, "run", DEMO, "--sim", "--seed", 1, "--json", "--fault", "robot_disconnect@88", "--runs", tmp_path
+    )
+    assert rc == 1 and s["state"] == "Fault" and "motion 88" in s["faults"][0]
+    assert "intersections" not in s["print"]  # stopped before the print's inspection reported
+    run = Path(s["run_dir"])
+    assert (run / "print" / "task1.npz").is_file()  # the finished print's state, kept
+    rc, r = run_cli(capsys, "resume", str(run), "--json")
+    assert rc == 0 and r["state"] == "Done" and r["faults"] == []
+    _assert_every_block(r)  # the print inspected after the resume, then the tape
+    # the same print, inspected from the state it was left in: the crossings and the alignment as undisturbed
+    assert r["print"]["intersections"] == dry_run.summary["print"]["intersections"]
+    assert r["print"]["moves"] == dry_run.summary["print"]["moves"]
+    assert r["print"]["alignment"]["checks"] == dry_run.summary["print"]["alignment"]["checks"]
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events].count("print_restored") == 1
+    assert [e["event"] for e in events].count("printed") == 1  # printed once, never again
+
+
+@pytest.mark.slow
+def test_a_print_whose_kept_state_is_damaged_or_gone_is_said_so_on_resume(tmp_path, capsys):
+    rc, s = run_cli(
+        capsys, "run", DEMO, "--sim", "--seed", 1, "--json", "--fault", "robot_disconnect@88", "--runs", tmp_path
+    )
+    run = Path(s["run_dir"])
+    kept = run / "print" / "task1.npz"
+    good = kept.read_bytes()
+    kept.write_bytes(good[: len(good) // 2])  # cut short
+    rc, r = run_cli(capsys, "resume", str(run), "--json")
+    assert rc == 1 and r["state"] == "Fault"
+    assert "task1.npz: the finished print's state cannot be read" in r["faults"][0]
+    kept.unlink()  # a run of before prints kept their state
+    capsys.readouterr()
+    assert main(["resume", str(run), "--json"]) == 0
+    out = capsys.readouterr()
+    assert "the print's state was not kept (an older run): not inspected" in out.err
+    r = json.loads(out.out.strip().splitlines()[-1])
+    assert r["state"] == "Done" and [i["inspect"] for i in r["inspections"]] == ["tape"]
