@@ -8,21 +8,23 @@ orientations) on the same frames:
   3-10 yarns/cm, profiles, gaps, float boundaries, per-system sheen, streaks, crimp, carbon, glass, aramid,
   blur, noise, JPEG, lighting gradients) on a flat panel tilted up to 30 degrees, rendered at 5, 7, 9 and 12
   pixels a yarn (640 x 480 frames, the lens chosen for the resolution, 300 mm away). One JSON line per
-  family and resolution, for the tuning seeds and, separately, the held-out set
-  (:data:`~drivers.world.textile.HELD_OUT_SEEDS` of every family, every seed of
-  :data:`~drivers.world.textile.HELD_OUT_FAMILIES`), which no parameter was tuned on: on elements ranked
+  family and resolution, for the tuning seeds (0-2 of every family) and, separately, the held-out set
+  (seeds 5000-5002 of :data:`~drivers.world.textile.HELD_OUT_SEEDS`, 5000-5099, of every family), which no
+  parameter was tuned on nor looked at while tuning (the first round's held-out seeds, 1000-1099 and
+  every seed of the 3/1 twill and the 8-harness satin, were looked at: they are tuning seeds now): on elements ranked
   good, the mean angle error (over elements with the right number of systems), the fraction with the right
   number of systems, and coverage (the fraction of the good elements read at all);
 - **project**: the project's own textiles (``flat_panel`` etc., D435-like frames) on flat, tilted, draped and
   curved parts, as before; and the time to evaluate one 1920 x 1080 frame of about 2000 elements (median of
   5, one core), with its accuracy at 5 px a yarn.
 
-The last line is the summary, with the targets (issue 17): held-out mean error <= 1 deg and systems right
->= 98 % for every family except satin (>= 90 %, angles <= 1 deg) at every resolution, coverage >= 50 %, and
-<= 0.5 s for the 2000-element frame.
+The per-family tables (each method side by side) go to stderr. The last line is the summary, with the targets
+(issue 17): held-out mean error <= 1 deg and systems right >= 98 % for every family except satin (>= 90 %,
+angles <= 1 deg) at every resolution, coverage >= 50 %, and <= 0.5 s for the 2000-element frame.
 
-Usage: ``.venv/bin/python bench/fibre.py [quick] [families] [project] [timing]`` (quick: fewer seeds and
-cases; the parts named, default all three).
+Usage: ``.venv/bin/python bench/fibre.py [quick] [tuning] [families] [project] [timing]`` (quick: fewer
+seeds and cases; tuning: the tuning seeds only, no held-out rows, for tuning; the parts named, default all
+three).
 """
 
 from __future__ import annotations
@@ -60,8 +62,8 @@ TARGETS = {
     "seconds_per_frame_of_2000": 0.5,
 }
 RESOLUTIONS = (5.0, 7.0, 9.0, 12.0)  # pixels a yarn
-TUNING = range(0, 3)  # the tuning seeds the benchmark shows (of the families not held out)
-HELD_OUT = HELD_OUT_SEEDS[:3]
+TUNING = range(0, 3)  # the tuning seeds the benchmark shows (of every family)
+HELD_OUT = HELD_OUT_SEEDS[:3]  # 5000-5002
 CAMERAS = {"1920x1080": (1920, 1080, 1364.0), "1280x720": (1280, 720, 909.0)}
 
 
@@ -156,6 +158,26 @@ def _met(rec: dict) -> bool:
     )
 
 
+def table(label: str, recs: list[dict]) -> str:
+    """The records of one set as a text table: per family and resolution, each method's mean angle error (deg),
+    systems right and coverage, and whether the lattice method meets the targets."""
+
+    def cell(r: dict) -> str:
+        err = "-" if r["angle_error_deg_mean"] is None else f"{r['angle_error_deg_mean']:.2f}"
+        right = "-" if r["systems_right_fraction"] is None else f"{100 * r['systems_right_fraction']:.0f} %"
+        cov = "-" if r["coverage"] is None else f"{100 * r['coverage']:.0f} %"
+        return f"{err:>6} {right:>6} {cov:>6}"
+
+    lines = [
+        f"{label}: mean angle error (deg), systems right, coverage, on the elements ranked good",
+        f"{'family':<9} {'px/yarn':>7}  {'lattice':^20}  {'hog':^20}  met",
+    ]
+    for r in recs:
+        met = "yes" if _met(r) else "no"
+        lines.append(f"{r['family']:<9} {r['px_per_yarn']:>7g}  {cell(r['lattice'])}  {cell(r['hog'])}  {met}")
+    return "\n".join(lines)
+
+
 def cases(quick: bool) -> list[tuple]:
     down = lambda x, y, z: pose_from_xyzrpy([x, y, z, 180, 0, 0])  # noqa: E731
     out = [
@@ -242,17 +264,20 @@ def _pool(runs: list[dict], method: str) -> dict:
     }
 
 
-def main(quick: bool = False, parts: tuple[str, ...] = ("families", "project", "timing")) -> dict:
+def main(
+    quick: bool = False, parts: tuple[str, ...] = ("families", "project", "timing"), held_out: bool = True
+) -> dict:
     summary: dict = {"benchmark": "fibre", "targets": TARGETS}
     if "families" in parts:
         tuning = [f for f in FAMILIES if f not in HELD_OUT_FAMILIES]
-        for label, seeds, families in (
-            ("tuning", TUNING[:1] if quick else TUNING, tuning),
-            ("held_out", HELD_OUT[:1] if quick else HELD_OUT, FAMILIES),
-        ):
+        sets = [("tuning", TUNING[:1] if quick else TUNING, tuning)]
+        if held_out:
+            sets.append(("held_out", HELD_OUT[:1] if quick else HELD_OUT, FAMILIES))
+        for label, seeds, families in sets:
             recs = family_runs(list(seeds), families)
             for rec in recs:
                 print(json.dumps({"part": f"families/{label}", **rec, "met": _met(rec)}), flush=True)
+            print(table(label, recs), file=sys.stderr, flush=True)
             summary[label] = {
                 "records": len(recs),
                 "met": sum(_met(r) for r in recs),
@@ -290,4 +315,4 @@ def main(quick: bool = False, parts: tuple[str, ...] = ("families", "project", "
 if __name__ == "__main__":
     args = sys.argv[1:]
     chosen = tuple(a for a in args if a in ("families", "project", "timing")) or ("families", "project", "timing")
-    print(json.dumps({"part": "summary", **main(quick="quick" in args, parts=chosen)}))
+    print(json.dumps({"part": "summary", **main(quick="quick" in args, parts=chosen, held_out="tuning" not in args)}))

@@ -322,10 +322,30 @@ PEAKNESS = 2.0
 _BELOW = (0.3, 0.75)
 #: A second (third) system must hold at least this fraction of the strongest one's peak power.
 MIN_POWER = (0.006, 0.05)
-#: ... and stand this many times above the band's median power over 12 directions 15 degrees apart.
+#: ... and stand this many times above the band's power in no particular direction, over 12 directions 15
+#: degrees apart: a histogram's candidate above its lower quartile (a checkerboard of floats spills its
+#: diagonals' peaks, at 0.7 of the yarn frequency, into the band on a third of those directions, the systems
+#: take two more), a direction only the spectrum suggests above its median (a twill's float lattice leaks
+#: into the band near the systems).
 ABOVE_FLOOR = 1.5
+FLOOR_PERCENTILE = (25.0, 50.0)
+#: A checkerboard of floats (a plain weave): both diagonals between the first system and 90 degrees from it
+#: peak, over ``CHECKER_BAND`` of the yarn frequency (about 1 / sqrt(2)), at least ``CHECKER`` times the first
+#: system's peak in the band (a twill's float lattice and its products with the yarns' profile reach both
+#: diagonals too, but weaker against its yarns' own lines).
+CHECKER = 4.0
+CHECKER_BAND = np.linspace(0.62, 0.8, 5)
+#: A checkerboard read from its diagonals alone: they hold at least ``BOARD`` times the power of the
+#: histogram's strongest peak's own line at the yarn frequency (a grid of gaps between the yarns puts weaker
+#: peaks on the diagonals of its cells: read the wrong way round, its axes would look like a checkerboard's
+#: diagonals).
+BOARD = 8.0
+CHECKER_DEG = 6.0  # ... and the second system is then taken within this of 90 degrees from the first
 #: The two systems of a woven or stitched fabric are at least this far apart (90 less the largest shear).
 MIN_WOVEN_DEG = 65.0
+#: The view's yarn frequency is the finest peak of the vote of the patches' fundamentals with at least this
+#: fraction of the vote's highest.
+VOTE_FINEST = 0.5
 _RADII = 32  # samples along a line of the spectrum
 _HYPOTHESES = np.arange(-12.0, 12.1, 2.0)  # offsets (deg) searched about 90 and +-60 degrees from the first system
 _CHUNK = 1024  # patches a batch (bounds the memory of the spectra)
@@ -380,15 +400,85 @@ def _fundamental(lines: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.n
     return radii[first], np.take_along_axis(lines, first[..., None], axis=-1)[..., 0]
 
 
-def _lattice_select(phi, lines, radii, r_view, max_systems, window_px, strong=None, floor=None):
+def _finest_peak(vote: np.ndarray, fraction: float) -> int:
+    """The index of the finest (highest-frequency) local maximum of ``vote`` holding at least ``fraction`` of
+    its highest value: a weave's yarn frequency is its finest fundamental (stitching threads, floats and the
+    lighting repeat over coarser periods, and may carry more edges)."""
+    left = np.concatenate([[-np.inf], vote[:-1]])
+    right = np.concatenate([vote[1:], [-np.inf]])
+    peaks = np.flatnonzero((vote >= left) & (vote > right) & (vote >= fraction * vote.max()) & (vote > 0))
+    return int(peaks[-1]) if len(peaks) else int(np.argmax(vote))
+
+
+def _checkerboard(phi, lines, lines_of, lines_at, radii):
+    """Per patch (E,): whether it is a checkerboard of floats without visible yarns (a plain weave whose systems
+    differ in brightness, coarse or blurred): the two strongest lines of its spectrum lie on the diagonals
+    45 degrees either side of the histogram's strongest peak (the floats' edges run along the systems), at
+    one radius, well above the peak's own line; the yarn frequency that follows (sqrt(2) times the
+    diagonals'), and the systems' fibre directions (E, 2) (deg, (-90, 90]), from the diagonals': the
+    histogram's refinement is biased on a checkerboard (its corners' gradients).
+
+    ``lines_of(directions, radii)`` reads the spectra of all patches, ``lines_at(ids, directions, radii)``
+    those of patches ``ids`` (sorted) only: the fine search runs where a coarse one found both diagonals."""
+    e_all = phi.shape[0]
+    h0_all = np.nan_to_num(phi[:, 0])
+    top_all = np.max(np.where(np.isfinite(phi)[..., None], lines[:, : phi.shape[1]], 0.0), axis=(1, 2))
+    coarse = lines_of((h0_all[:, None] + np.array([45.0, -45.0])[None, :]) % 180.0, radii).max(axis=2)  # (E, 2)
+    ids = np.flatnonzero(np.isfinite(phi[:, 0]) & (coarse.min(axis=1) >= 0.25 * np.maximum(top_all, coarse.max(1))))
+    board_all = np.zeros(e_all, bool)
+    r_all, deg_all = np.ones(e_all), np.zeros((e_all, 2))
+    if not len(ids):
+        return board_all, r_all, deg_all
+    e, h0, top = len(ids), h0_all[ids], top_all[ids]
+    offs = np.arange(-6.0, 6.1, 1.0)
+    dd = (h0[:, None, None] + np.array([45.0, -45.0])[None, :, None] + offs[None, None, :]) % 180.0
+    dl = lines_at(ids, dd.reshape(e, -1), radii).reshape(e, 2, len(offs), len(radii))
+    strength = dl.sum(axis=3)  # (E, 2, O): a line's power (smoother in angle than its peak's)
+    best = np.argmax(strength, axis=2)  # (E, 2): each diagonal's best offset
+    # sub-step: a parabola through the best offset and its neighbours
+    b0, b1 = np.clip(best - 1, 0, len(offs) - 1), np.clip(best + 1, 0, len(offs) - 1)
+    y0, y1, y2 = (np.take_along_axis(strength, b[..., None], axis=2)[..., 0] for b in (b0, best, b1))
+    den = y0 - 2.0 * y1 + y2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where((b0 < best) & (b1 > best) & (den < 0), 0.5 * (y0 - y2) / den, 0.0)
+    diag_deg = h0[:, None] + np.array([45.0, -45.0])[None, :] + offs[best] + frac * (offs[1] - offs[0])
+    dline = np.take_along_axis(dl, best[:, :, None, None], axis=2)[:, :, 0, :]  # (E, 2, R)
+    at = np.argmax(dline, axis=2)
+    rd, pd = radii[at], dline.max(axis=2)  # (E, 2)
+    r_yarn = np.sqrt(2.0) * rd.mean(axis=1)
+    own = lines_at(ids, h0[:, None], radii)[:, 0]  # (E, R) the first system's line
+    # nothing on it from half the yarn frequency on (a grid of gaps has its yarn frequency there, and its cells'
+    # diagonals at sqrt(2) times it: read as a checkerboard's, they would double the yarn frequency)
+    lo = np.maximum(0.42 * r_yarn, 2.1 * radii[0])  # (beyond the window's leakage of the mean)
+    near = (radii[None, :] >= lo[:, None]) & (radii[None, :] <= 1.15 * r_yarn[:, None])
+    own_peak = np.max(np.where(near, own, 0.0), axis=1)
+    board = (
+        (np.abs(rd[:, 0] - rd[:, 1]) <= 0.12 * rd.mean(axis=1))
+        & (at.min(axis=1) > 0)
+        & (pd.min(axis=1) >= BOARD * own_peak)
+        & (pd.min(axis=1) >= 0.5 * np.maximum(top, pd.max(axis=1)))
+        & (r_yarn <= radii[-1])
+    )
+    # the systems' normals: the sum and the difference of the diagonals' (unit) wave vectors
+    rad = np.radians(diag_deg)
+    vp = np.stack([np.cos(rad[:, 0]), np.sin(rad[:, 0])], axis=1)
+    vm = np.stack([np.cos(rad[:, 1]), np.sin(rad[:, 1])], axis=1)
+    k0, k1 = vp + vm, vp - vm
+    normals = np.degrees(np.stack([np.arctan2(k0[:, 1], k0[:, 0]), np.arctan2(k1[:, 1], k1[:, 0])], axis=1))
+    board_all[ids], r_all[ids], deg_all[ids] = board, r_yarn, _wrap90(normals + 90.0)
+    return board_all, r_all, deg_all
+
+
+def _lattice_select(phi, lines, radii, r_view, max_systems, window_px, strong=None, floor=None, checker=None):
     """Per patch: which candidate directions are fibre systems, from their lines of the spectrum.
 
     ``phi`` (E, C) candidate normals (NaN: none), ``lines`` (E, C, R) their spectra's lines, ``r_view`` the
     view's yarn frequency, ``window_px`` the side of the analysed windows, ``strong`` (E, C) the candidates
-    a braid's systems may be taken from, ``floor`` (E,) the band's power in no particular direction (a
-    weave's second system stands ``ABOVE_FLOOR`` times above it). Returns the chosen candidates (lists of
-    indices, strongest first), each patch's yarn frequency (cycles/px) and
-    the weakest chosen system's power over the strongest's.
+    a braid's systems may be taken from, ``floor`` (E,) or (E, C) the band's power in no particular direction
+    (a weave's second system stands ``ABOVE_FLOOR`` times above it), ``checker`` (E,) where the spectrum
+    shows a plain weave's checkerboard of floats (its second system then need only have a peak in the band,
+    about 90 degrees from the first). Returns the chosen candidates (lists of indices, strongest first), each
+    patch's yarn frequency (cycles/px) and the weakest chosen system's power over the strongest's.
     """
     e = lines.shape[0]
     fin = np.isfinite(phi)
@@ -411,7 +501,7 @@ def _lattice_select(phi, lines, radii, r_view, max_systems, window_px, strong=No
     # strong candidates about 60 degrees apart, the strongest line among them, each with its peak in the
     # band, need no clean line
     strong = fin if strong is None else strong & fin
-    above = np.ones_like(ok) if floor is None else peak_unweighted >= ABOVE_FLOOR * floor[:, None]
+    above = np.ones_like(ok) if floor is None else peak_unweighted >= ABOVE_FLOOR * floor.reshape(e, -1)
     top_strong = np.max(np.where(strong, peak, 0.0), axis=1)
     ok3 = strong & (peak >= MIN_POWER[1] * top_strong[:, None])
     order3 = np.argsort(-np.where(ok3, peak, -1.0), axis=1)[:, :6]
@@ -437,6 +527,9 @@ def _lattice_select(phi, lines, radii, r_view, max_systems, window_px, strong=No
     # need only peak in the band (a twill's off-axis peaks leak into it from below)
     near90 = np.abs(90.0 - sep[rows, a]) <= 14.0
     ok2 = ok | (near90 & fin & (peak_unweighted > under) & (peak > 0))
+    if checker is not None:
+        ok2 |= checker[:, None] & (np.abs(90.0 - sep[rows, a]) <= CHECKER_DEG) & fin & (peak > 0)
+        above = above | checker[:, None]
     oks = np.take_along_axis(ok2, order, axis=1)
     oks[:, 0] = np.take_along_axis(ok, order[:, :1], axis=1)[:, 0]
     second = oks & (np.take_along_axis(sep[rows, a], order, axis=1) >= MIN_WOVEN_DEG)
@@ -520,6 +613,14 @@ def lattice_directions_stack(
             ]
         )
 
+    def lines_at(ids: np.ndarray, directions: np.ndarray, radii_: np.ndarray) -> np.ndarray:
+        out = []
+        for (p, n), c0 in zip(spectra, chunks, strict=True):
+            sel = ids[(ids >= c0) & (ids < c0 + _CHUNK)]
+            if len(sel):
+                out.append(_lines(p[sel - c0], n, np.nan_to_num(directions[np.searchsorted(ids, sel)]), radii_))
+        return np.concatenate(out)
+
     lines = lines_of(phi, radii)
     # the view's yarn frequency: a vote over the patches of their strong candidates' fundamentals, each
     # weighted by the gradients behind it (edges run along the yarns: the floats' coarser patterns, a
@@ -529,7 +630,7 @@ def lattice_directions_stack(
     peak_w = height / np.maximum(height.max(axis=1, keepdims=True), 1e-20)
     vote = np.bincount(at.ravel(), np.where(peak_w >= 0.3, peak_w, 0.0).ravel(), len(radii))
     vote = np.convolve(vote, [0.5, 1.0, 0.5], mode="same")
-    r_view = float(radii[np.argmax(vote)])
+    r_view = float(radii[_finest_peak(vote, VOTE_FINEST)])
     chosen, r_tile, _ = _lattice_select(phi, lines, radii, r_view, 1, s)
     # about the first system: the lattice's hypotheses (a second at about 90 degrees, a braid's at +-60),
     # of each group of offsets the direction with the strongest peak in the band
@@ -546,9 +647,24 @@ def lattice_directions_stack(
     phi = np.concatenate([phi, hyp_phi], axis=1)
     lines = np.concatenate([lines, hyp_lines], axis=1)
     strong = np.concatenate([strong, np.zeros(hyp_phi.shape, bool)], axis=1)
+    # a plain weave whose systems differ in brightness is a checkerboard of floats: its strongest lattice peaks
+    # lie on both diagonals between the systems, at 1 / sqrt(2) of the yarn frequency (a twill or a satin has
+    # its float lattice on one oblique line only), and its yarns' own lines are faint
+    offs = np.arange(-6.0, 6.1, 3.0)
+    diag = (np.nan_to_num(first)[:, None, None] + np.array([45.0, -45.0])[None, :, None] + offs[None, None, :]) % 180.0
+    dv = lines_of(diag.reshape(e, -1), CHECKER_BAND, r_tile).max(axis=2).reshape(e, 2, len(offs)).max(axis=2)
+    pf = lines_of(np.nan_to_num(first)[:, None], np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)[:, 0]
+    checker = np.isfinite(first) & (dv.min(axis=1) >= CHECKER * pf)
     around = (np.nan_to_num(first)[:, None] + np.arange(0.0, 180.0, 15.0)[None, :]) % 180.0
-    floor = np.median(lines_of(around, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2), axis=1)
-    chosen, r_tile, weakest = _lattice_select(phi, lines, radii, r_view, max_systems, s, strong, floor)
+    band = lines_of(around, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
+    # a histogram candidate (edges run along it) against the band's lower quartile, a direction only the
+    # spectrum suggests against its median
+    floor = np.where(
+        np.arange(phi.shape[1])[None, :] < height.shape[1],
+        np.percentile(band, FLOOR_PERCENTILE[0], axis=1)[:, None],
+        np.percentile(band, FLOOR_PERCENTILE[1], axis=1)[:, None],
+    )
+    chosen, r_tile, weakest = _lattice_select(phi, lines, radii, r_view, max_systems, s, strong, floor, checker)
     found = np.array([bool(ch) and textured[i] for i, ch in enumerate(chosen)])
     # one system only where the histogram agrees: its direction must be one of the histogram's main peaks
     # (a checkerboard of floats without a yarn grid shows one clean diagonal line; its edges do not)
@@ -558,10 +674,21 @@ def lattice_directions_stack(
             with np.errstate(invalid="ignore"):
                 found[i] = bool(np.nanmin(_circ(main[i], phi[i, ch[0]]), initial=90.0) <= 6.0)
     chosen = [ch if found[i] else [] for i, ch in enumerate(chosen)]
-    pr = np.array([i for i, ch in enumerate(chosen) for _ in ch], dtype=np.int64)
-    pc = np.array([int(round(phi[i, j] * BINS / 180.0)) % BINS for i, ch in enumerate(chosen) for j in ch], np.int64)
+    dirs = [[float(phi[i, j]) for j in ch] for i, ch in enumerate(chosen)]
+    if max_systems >= 2:
+        board, board_r, board_deg = _checkerboard(phi, lines, lines_of, lines_at, radii)
+        for i in np.flatnonzero(board & textured):
+            h0 = float(phi[i, 0])
+            # the second: the histogram's peak nearest 90 degrees from the first, if near, else 90 degrees on
+            others = phi[i, 1 : height.shape[1]]
+            d90 = np.abs(90.0 - _circ(np.nan_to_num(others, nan=h0), h0))
+            k = int(np.argmin(d90))
+            dirs[i] = [h0, float(others[k]) if d90[k] <= 8.0 else (h0 + 90.0) % 180.0]
+            found[i], r_tile[i], weakest[i] = True, board_r[i], 1.0
+    pr = np.array([i for i, d in enumerate(dirs) for _ in d], dtype=np.int64)
+    pc = np.array([int(round(a * BINS / 180.0)) % BINS for d in dirs for a in d], np.int64)
     angles = _refined_angles(s2, c2, energy, pr, pc, 25.0, refine_window_deg)
-    nsys = np.array([len(ch) for ch in chosen])
+    nsys = np.array([len(d) for d in dirs])
     conf = _confidence(hist, pr, pc, nsys, 25.0)
     conf = np.where(nsys > 1, conf * np.sqrt(np.clip(weakest * 10.0, 0.0, 1.0)), conf)
     out = _results(nsys, angles, hist[pr, pc] if len(pr) else np.zeros(0), conf)
@@ -571,6 +698,10 @@ def lattice_directions_stack(
         base = _analyse(gx[missing], gy[missing], None, max_systems, 0.35, 25.0, min_contrast, refine_window_deg)
         for i, r in zip(missing, base, strict=True):
             out[i] = r
+    if max_systems >= 2:  # a checkerboard's angles from its lattice
+        for i in np.flatnonzero(board & textured):
+            r = out[i]
+            out[i] = FibreResult(2, tuple(sorted(round(float(a), 4) for a in board_deg[i])), r.confidence, r.peaks)
     spacing = np.round(1.0 / r_tile, 4).tolist()
     return [
         FibreResult(r.n_systems, r.angles_deg, r.confidence, r.peaks, spacing[i]) if found[i] else r

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import re
 from collections.abc import Sequence
@@ -30,8 +31,7 @@ import numpy as np
 
 from vision.camera import project
 from vision.errors import NoValidDepth, VisionError
-from vision.fibre_map import RANKS, ElementResult, FibreInspection, inspect_fibre
-from vision.overlay import save_png
+from vision.fibre_map import RANKS, FibreInspection, inspect_fibre
 from vision.poses import invert, transform_points
 
 #: At most this many fibre systems per element go into the table and the VTK file.
@@ -64,14 +64,7 @@ def _num(v, ndigits: int) -> float | None:
     if v is None:
         return None
     v = float(v)
-    return round(v, ndigits) + 0.0 if np.isfinite(v) else None  # + 0.0: no "-0.0" in the table
-
-
-def _directions(r: ElementResult) -> np.ndarray:
-    """(k, 3) the element's fibre directions, k <= MAX_SYSTEMS, each of unit length."""
-    d = np.asarray(r.directions, float).reshape(-1, 3)[:MAX_SYSTEMS]
-    n = np.linalg.norm(d, axis=1, keepdims=True)
-    return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+    return round(v, ndigits) + 0.0 if math.isfinite(v) else None  # + 0.0: no "-0.0" in the table
 
 
 def table_rows(inspection: FibreInspection) -> list[dict]:
@@ -84,11 +77,12 @@ def table_rows(inspection: FibreInspection) -> list[dict]:
     number found.
     """
     rows = []
-    for r in inspection.results:
-        c = np.asarray(r.centre, float).reshape(3)
-        n = np.asarray(r.normal, float).reshape(3)
+    vectors = _fibre_vectors(inspection).tolist()
+    for r, dv in zip(inspection.results, vectors, strict=True):
+        c = np.asarray(r.centre, float).reshape(3).tolist()
+        n = np.asarray(r.normal, float).reshape(3).tolist()
         angles = list(r.angles_deg)[:MAX_SYSTEMS]
-        d = _directions(r)
+        d = dv[: min(len(np.asarray(r.directions).reshape(-1, 3)), MAX_SYSTEMS)]
         row = {
             "id": int(r.id),
             "x": _num(c[0], 3),
@@ -107,7 +101,7 @@ def table_rows(inspection: FibreInspection) -> list[dict]:
             row[f"angle_{k + 1}_deg"] = _num(angles[k], 3) if k < len(angles) else None
         for k in range(MAX_SYSTEMS):
             for j, axis in enumerate("xyz"):
-                row[f"d{k + 1}{axis}"] = _num(d[k, j], 6) if k < len(d) else None
+                row[f"d{k + 1}{axis}"] = _num(d[k][j], 6) if k < len(d) else None
         rows.append(row)
     return rows
 
@@ -155,9 +149,10 @@ def _fibre_vectors(inspection: FibreInspection) -> np.ndarray:
     """(E, MAX_SYSTEMS, 3) unit fibre direction per element and system, zeros where absent."""
     out = np.zeros((len(inspection.results), MAX_SYSTEMS, 3))
     for i, r in enumerate(inspection.results):
-        d = _directions(r)
+        d = np.asarray(r.directions, float).reshape(-1, 3)[:MAX_SYSTEMS]
         out[i, : len(d)] = d
-    return out
+    n = np.linalg.norm(out, axis=2, keepdims=True)
+    return np.divide(out, n, out=np.zeros_like(out), where=n > 0)
 
 
 # ----------------------------------------------------------------------------------------------- VTK
@@ -166,7 +161,8 @@ def _fibre_vectors(inspection: FibreInspection) -> np.ndarray:
 def _vtk_floats(values: np.ndarray, per_line: int, digits: int = 9) -> list[str]:
     a = np.asarray(values, float).reshape(-1, per_line)
     a = np.where(np.abs(a) < 1e-12, 0.0, a)
-    return [" ".join(f"{v:.{digits}g}" for v in row) for row in a]
+    fmt = " ".join([f"%.{digits}g"] * per_line)
+    return [fmt % row for row in map(tuple, a.tolist())]
 
 
 def to_vtk(inspection: FibreInspection, title: str = "fibre orientation") -> str:
@@ -253,18 +249,17 @@ def abaqus_axes(inspection: FibreInspection) -> dict[int, tuple[np.ndarray, np.n
     "not_evaluated", at least one system), its 1-based Abaqus id -> ``(a, b)``: ``a`` the unit fibre
     direction of system 1 (the local 1-axis), ``b = normal x a`` normalised (in the local 1-2 plane, so
     that the local 3-axis is the element's normal)."""
-    out = {}
-    for i, r in enumerate(inspection.results):
-        d = _directions(r)
-        if r.rank == "not_evaluated" or not len(d) or not np.any(d[0]):
-            continue
-        a = d[0]
-        b = np.cross(np.asarray(r.normal, float).reshape(3), a)
-        nb = np.linalg.norm(b)
-        if nb < 1e-6:  # a fibre along the normal: not a direction in the surface
-            continue
-        out[i + 1] = (a, b / nb)
-    return out
+    results = inspection.results
+    if not results:
+        return {}
+    a = _fibre_vectors(inspection)[:, 0]  # (E, 3), zeros where there is no system
+    normals = np.array([np.asarray(r.normal, float).reshape(3) for r in results])
+    b = np.cross(normals, a)
+    nb = np.linalg.norm(b, axis=1)
+    evaluated = np.array([r.rank != "not_evaluated" for r in results])
+    # (a fibre along the normal is not a direction in the surface)
+    keep = evaluated & np.any(a != 0, axis=1) & (nb >= 1e-6)
+    return {int(i) + 1: (a[i], b[i] / nb[i]) for i in np.flatnonzero(keep)}
 
 
 def to_abaqus(inspection: FibreInspection, part: str = "PREFORM", element_type: str = "S4R") -> str:
@@ -433,19 +428,23 @@ def overlay(
         colour = _GOOD if results[i].rank == "good" else _ACCEPTABLE
         cv2.polylines(img, [_fix(uv[i]).reshape(-1, 1, 2)], True, colour, 2 * thick, cv2.LINE_AA, shift=4)
     half = fibre_half_length * mesh.element_mm
-    for i in np.flatnonzero(here):
-        d = _directions(results[i])
-        if not len(d):
-            continue
-        c = np.asarray(mesh.centres[i], float)
-        ends = np.concatenate([c - half * d, c + half * d])  # (2k, 3): all starts, then all ends
+    idx = np.flatnonzero(here)
+    if len(idx):  # every fibre line's ends projected at once
+        d = _fibre_vectors(inspection)[idx]  # (M, S, 3), zeros where absent
+        has = np.linalg.norm(d, axis=2) > 0
+        c = np.asarray(mesh.centres, float)[idx][:, None, :]
+        ends = np.concatenate([(c - half * d).reshape(-1, 3), (c + half * d).reshape(-1, 3)])
         e_uv, e_ok = _to_pixels(ends, K, T_base_cam, dist, (h, w))
-        k = len(d)
-        for s in range(k):
-            if e_ok[s] and e_ok[s + k]:
-                p, q = _fix(e_uv[s]), _fix(e_uv[s + k])
-                colour = angle_colour(results[i].angles_deg[s]) if s < len(results[i].angles_deg) else _GREY
-                cv2.line(img, tuple(map(int, p)), tuple(map(int, q)), colour, thick + 1, cv2.LINE_AA, shift=4)
+        e_uv = np.where(e_ok[:, None], e_uv, 0.0)  # what is not drawn: no NaN to cast
+        m = len(idx) * MAX_SYSTEMS
+        p_all, q_all = _fix(e_uv[:m]).tolist(), _fix(e_uv[m:]).tolist()
+        drawn = (e_ok[:m] & e_ok[m:] & has.reshape(-1)).reshape(len(idx), MAX_SYSTEMS)
+        for row, i in enumerate(idx):
+            angles = results[i].angles_deg
+            for s in np.flatnonzero(drawn[row]):
+                k = row * MAX_SYSTEMS + s
+                colour = angle_colour(angles[s]) if s < len(angles) else _GREY
+                cv2.line(img, tuple(p_all[k]), tuple(q_all[k]), colour, thick + 1, cv2.LINE_AA, shift=4)
     if legend:
         _legend(img, view, thick)
     return img
@@ -532,7 +531,9 @@ class FolderWriter:
 
     def image(self, view: int, rgb: np.ndarray) -> str:
         path = self.folder / f"overlay_{view:03d}.png"
-        save_png(path, rgb)
+        # fast PNG compression (the default level takes several times as long for a few % smaller files)
+        if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"{path}: could not write the image")
         return str(path)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -91,7 +92,13 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UsageError(f"-o {out}: {exc}") from None
     if args.json:
-        print_json(result.to_json())
+        doc = result.to_json()
+        try:  # plain finite data, as print_json writes it, without importing what print_json needs (0.5 s)
+            text = json.dumps(doc, allow_nan=False)
+        except (TypeError, ValueError):
+            print_json(doc)
+        else:
+            print(text)
     else:
         ev = result.evaluated
         systems = np.bincount([r.n_systems for r in ev], minlength=4) if ev else np.zeros(4, int)

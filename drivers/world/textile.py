@@ -1166,16 +1166,20 @@ def curved_panel(
 # -- a broad family of textiles, and a held-out part of it ----------------------------------------------
 #: The families :func:`random_textile` draws from.
 FAMILIES: tuple[str, ...] = ("ud", "ncf", "plain", "twill", "twill31", "satin5", "satin8", "triaxial")
-#: Seeds a method may be tuned on (any family but the held-out families).
-TUNING_SEEDS = range(0, 1000)
-#: The held-out set: these seeds of every family, and every seed of ``HELD_OUT_FAMILIES``. No parameter of
-#: the fibre methods is tuned on them; the benchmark reports them separately.
-HELD_OUT_SEEDS = range(1000, 1100)
-HELD_OUT_FAMILIES: tuple[str, ...] = ("twill31", "satin8")
+#: Seeds a method may be tuned on, of every family (0-99 are the ones the benchmark uses).
+TUNING_SEEDS = range(0, 5000)
+#: The held-out set: these seeds of every family. No parameter of the fibre methods is tuned on them, nor
+#: looked at while tuning; the benchmark reports them separately. (Until the second round of issue 17 the
+#: held-out set was seeds 1000-1099 and every seed of the 3/1 twill and the 8-harness satin; the first round
+#: looked at those while tuning, so they are tuning seeds now and these seeds replace them.)
+HELD_OUT_SEEDS = range(5000, 5100)
+#: Families held out whole: none any more (the 3/1 twill and the 8-harness satin were, see above).
+HELD_OUT_FAMILIES: tuple[str, ...] = ()
 
 
 def held_out(family: str, seed: int) -> bool:
-    """Whether a draw of :func:`random_textile` belongs to the held-out set."""
+    """Whether a draw of :func:`random_textile` belongs to the held-out set (``family`` is kept for the
+    callers: no family is held out whole any more)."""
     return family in HELD_OUT_FAMILIES or seed in HELD_OUT_SEEDS
 
 
@@ -1205,7 +1209,7 @@ def random_textile(family: str, seed: int) -> tuple[TextileSpec, Imaging]:
     JPEG artefacts and a lighting gradient.
 
     >>> spec, imaging = random_textile("satin5", 3)
-    >>> spec.weave, 3.0 <= spec.yarns_per_cm <= 10.0, held_out("satin5", 3), held_out("satin8", 3)
+    >>> spec.weave, 3.0 <= spec.yarns_per_cm <= 10.0, held_out("satin5", 3), held_out("satin8", 5003)
     ('satin5', True, False, True)
     """
     if family not in FAMILIES:

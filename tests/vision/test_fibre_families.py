@@ -117,7 +117,9 @@ def test_the_hog_baseline_is_still_there_and_unknown_methods_are_refused():
 
 def test_the_random_family_and_its_held_out_part():
     assert set(HELD_OUT_FAMILIES) <= set(FAMILIES)
-    assert held_out("plain", 1000) and held_out("satin8", 0) and not held_out("plain", 0)
+    # the held-out set is seeds 5000-5099 of every family (the first round's, 1000-1099, are tuning seeds now)
+    assert held_out("plain", 5000) and held_out("satin8", 5099) and not held_out("plain", 5100)
+    assert not held_out("satin8", 0) and not held_out("plain", 1000) and not held_out("twill31", 3)
     a, b = random_textile("twill", 7), random_textile("twill", 7)
     assert a == b and random_textile("twill", 8) != a  # seeded
     specs = [random_textile(f, s)[0] for f in FAMILIES for s in range(6)]
@@ -127,3 +129,51 @@ def test_the_random_family_and_its_held_out_part():
     assert {s.stitch for s in specs} == {"none", "binder", "tricot"}
     with pytest.raises(ValueError, match="family"):
         random_textile("leno", 0)
+
+
+@pytest.mark.parametrize(("angle", "px_per_yarn"), [(-4.0, 5.0), (20.0, 7.0)])
+def test_a_plain_weave_that_is_a_checkerboard_of_floats(angle, px_per_yarn):
+    # no gaps, sharp float boundaries, one system half as bright: the spectrum's strongest lattice is the
+    # checkerboard's diagonals, the yarns' own lines are faint or absent (issue 17's plain weave at 5 px a
+    # yarn); the systems and their angles come from the diagonals
+    spec = TextileSpec(
+        "plain",
+        yarns_per_cm=4.0,
+        angle_deg=angle,
+        fill=1.0,
+        boundary="sharp",
+        profile="elliptical",
+        system_gain=(0.5, 1.0),
+        seed=3,
+    )
+    scene, frame, box = _frame(spec, px_per_yarn, blur_px=0.8)
+    _, good, truth = _read(scene, frame, box)
+    assert len(good) >= 50
+    np.testing.assert_allclose(np.sort(truth[0]), np.sort([angle, angle + 90.0 - 180.0 * (angle > 0)]), atol=1e-6)
+    right, err = _errors(good, truth, 2)
+    assert right >= 0.98 and err.mean() < 1.0
+    spacing = [e.spacing_mm for e in good if e.spacing_mm is not None]
+    assert np.median(spacing) == pytest.approx(2.5, rel=0.1)
+
+
+def test_unidirectional_with_binder_threads_at_45_degrees_at_12_px_a_yarn():
+    # the bright binder threads carry more edges than the yarns: the yarn frequency is the finest the patches
+    # agree on, not the one with the most edges behind it
+    spec = TextileSpec(
+        "ud",
+        yarns_per_cm=5.3,
+        angle_deg=-68.7,
+        fill=0.96,
+        profile="flat",
+        stitch="binder",
+        stitch_mm=6.9,
+        stitch_angle_deg=45.0,
+        seed=4,
+    )
+    scene, frame, box = _frame(spec, 12.0, blur_px=0.45)
+    _, good, truth = _read(scene, frame, box)
+    assert len(good) >= 10
+    right, err = _errors(good, truth, 1)
+    assert right >= 0.6 and err.mean() < 1.0
+    spacing = [e.spacing_mm for e in good if e.spacing_mm is not None and e.n_systems == 1]
+    assert np.median(spacing) == pytest.approx(10.0 / 5.3, rel=0.1)
