@@ -94,6 +94,21 @@ class Alignment:
         return float(np.hypot(self.dx_mm, self.dy_mm))
 
 
+def _window(
+    obs: Observation, planned: np.ndarray, unseen: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The observation's window of the grid: the cells seen (less ``unseen`` ones), the material observed there
+    (0 where not seen) and the planned coverage under it, as float32."""
+    rows, cols = obs.frac.shape
+    i0, j0 = obs.i0, obs.j0
+    seen = obs.seen.copy()
+    if unseen is not None:
+        seen &= ~unseen[i0 : i0 + rows, j0 : j0 + cols]
+    observed = np.where(seen, obs.frac, 0.0).astype(np.float32)
+    win = np.ascontiguousarray(planned[i0 : i0 + rows, j0 : j0 + cols], dtype=np.float32)
+    return seen, observed, win
+
+
 def register(
     obs: Observation,
     planned: np.ndarray,
@@ -115,13 +130,8 @@ def register(
     ``min_area_mm2`` of planned material (about 80 mm of a 2.5 mm bead), or the alignment does not converge
     within ``max_shift_mm`` with a correlation of at least ``min_score``.
     """
-    rows, cols = obs.frac.shape
-    i0, j0 = obs.i0, obs.j0
-    seen = obs.seen.copy()
-    if ignore is not None:
-        seen &= ~ignore[i0 : i0 + rows, j0 : j0 + cols]
-    observed = np.where(seen, obs.frac, 0.0).astype(np.float32)
-    win = np.ascontiguousarray(planned[i0 : i0 + rows, j0 : j0 + cols], dtype=np.float32)
+    seen, observed, win = _window(obs, planned, ignore)
+    rows, cols = seen.shape
     m = int(np.ceil(max_shift_mm / grid.cell_mm))
     if rows <= 2 * m + 4 or cols <= 2 * m + 4:
         return None
@@ -383,15 +393,10 @@ def register_pinned(
     seen empty. The offset is found by an exhaustive search of the masked sum of squared differences, then
     refined with the rotation by ECC (``rotation``) as in :func:`register`.
     ``None`` when too little planned material is in view or the match is poor."""
-    rows, cols = obs.frac.shape
-    i0, j0 = obs.i0, obs.j0
-    seen = obs.seen.copy()
-    if unseen is not None:
-        seen &= ~unseen[i0 : i0 + rows, j0 : j0 + cols]
-    observed = np.where(seen, obs.frac, 0.0).astype(np.float32)
+    seen, observed, win = _window(obs, planned, unseen)
+    (rows, cols), i0, j0 = seen.shape, obs.i0, obs.j0
     if clutter is not None:
         observed[clutter[i0 : i0 + rows, j0 : j0 + cols]] = 0.0
-    win = np.ascontiguousarray(planned[i0 : i0 + rows, j0 : j0 + cols], dtype=np.float32)
     m = int(np.ceil(max_shift_mm / grid.cell_mm))
     if rows <= 4 * m + 4 or cols <= 4 * m + 4:
         return None
