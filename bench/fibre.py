@@ -16,11 +16,13 @@ orientations) on the same frames:
   number of systems, and coverage (the fraction of the good elements read at all);
 - **project**: the project's own textiles (``flat_panel`` etc., D435-like frames) on flat, tilted, draped and
   curved parts, as before; and the time to evaluate one 1920 x 1080 frame of about 2000 elements (median of
-  5, one core), with its accuracy at 5 px a yarn.
+  5, one core), with its accuracy at 5 px a yarn, and of ``cell inspect fibre`` on that frame as a whole
+  process (``process_seconds_median``: imports, analysis and outputs).
 
 The per-family tables (each method side by side) go to stderr. The last line is the summary, with the targets
 (issue 17): held-out mean error <= 1 deg and systems right >= 98 % for every family except satin (>= 90 %,
-angles <= 1 deg) at every resolution, coverage >= 50 %, and <= 0.5 s for the 2000-element frame.
+angles <= 1 deg) at every resolution, coverage >= 50 %, <= 0.5 s for the 2000-element frame and <= 2 s for the
+whole process.
 
 Usage: ``.venv/bin/python bench/fibre.py [quick] [tuning] [families] [project] [timing]`` (quick: fewer
 seeds and cases; tuning: the tuning seeds only, no held-out rows, for tuning; the parts named, default all
@@ -30,8 +32,12 @@ three).
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 from _common import np  # first: it limits numpy and OpenCV to one thread
 
@@ -60,6 +66,7 @@ TARGETS = {
     "systems_right_fraction_satin": 0.90,
     "coverage": 0.5,
     "seconds_per_frame_of_2000": 0.5,
+    "process_seconds_per_frame": 2.0,
 }
 RESOLUTIONS = (5.0, 7.0, 9.0, 12.0)  # pixels a yarn
 TUNING = range(0, 3)  # the tuning seeds the benchmark shows (of every family)
@@ -230,12 +237,30 @@ def cases(quick: bool) -> list[tuple]:
     return out
 
 
+def process_seconds(frame, space, repeats: int) -> list[float]:
+    """Wall time of ``cell inspect fibre FRAME --json`` on ``frame``, as a whole process (imports, analysis and
+    every output written), ``repeats`` times."""
+    lo, hi = space
+    times = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = frame.save(Path(tmp) / "frame.npz")
+        cmd = [sys.executable, "-m", "cell.cli", "inspect", "fibre", str(path), "-o", str(Path(tmp) / "out")]
+        cmd += ["--space", *(f"{v:g}" for v in (*lo, *hi)), "--json"]
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+            times.append(time.perf_counter() - t0)
+    return times
+
+
 def timing(repeats: int = 5) -> dict:
-    """A 1920 x 1080 frame of about 2000 elements: a 700 x 500 mm twill panel from 420 mm."""
+    """A 1920 x 1080 frame of about 2000 elements: a 700 x 500 mm twill panel from 420 mm; in-process per method,
+    and ``cell inspect fibre`` on it as a whole process."""
     scene = flat_panel("twill", 20.0, size_mm=(700.0, 500.0))
     K, w, h = _camera("1920x1080")
     frame = scene.render(pose_from_xyzrpy([500, 0, 425, 180, 0, 0]), K, w, h, noise=DepthNoise(), rng=0)
-    out = {"camera": "1920x1080"}
+    process = process_seconds(frame, _space(scene), repeats)
+    out = {"camera": "1920x1080", "process_seconds_median": round(float(np.median(process)), 3)}
     for method in METHODS:
         times, result = [], None
         for _ in range(repeats):
@@ -309,6 +334,8 @@ def main(
         print(json.dumps({"part": "timing", **t}), flush=True)
         summary["seconds_per_frame_of_2000"] = {m: t[m]["seconds_median"] for m in METHODS}
         summary["met_time"] = t["lattice"]["seconds_median"] <= TARGETS["seconds_per_frame_of_2000"]
+        summary["process_seconds_per_frame"] = t["process_seconds_median"]
+        summary["met_process_time"] = t["process_seconds_median"] <= TARGETS["process_seconds_per_frame"]
     return summary
 
 
