@@ -1169,6 +1169,13 @@ def _load_profile(path: Path, which: str | None = None) -> tuple[CellProfile, di
     return profile.model_copy(update={"camera": cam, "cameras": [cam]}), lines
 
 
+def _on_tool(profile: CellProfile, tool: str, X_cam_tool: np.ndarray) -> np.ndarray:
+    """A camera mounting given for the camera's tool (``T_tcp_cam`` of ``camera.tool``) as seen from ``tool``'s
+    TCP: the camera is on the flange, so only the TCPs differ."""
+    F = {t.name: pose_from_xyzrpy(t.tcp) for t in profile.tools}
+    return invert(F[tool]) @ F[profile.camera.tool] @ X_cam_tool
+
+
 def _devices(opts: Options, loaded: LoadedRecipe, url: RobotURL, tool: str, X_cam_tool: np.ndarray | None, seed: int):
     """The devices (not connected): in a dry or air run the calibration sim, its camera mounted off ``X_cam_tool``
     (the profile's nominal mounting for the camera's tool)."""
@@ -1219,8 +1226,7 @@ def prepare(opts: Options, check: bool = False) -> Job:
     X_profile, source = nominal_mounting(profile, path, None) if opts.sim or not check else (None, "")
     X_cam_tool, source = _check_file(opts, profile, path) if check else (X_profile, source)
     devices = _devices(opts, loaded, url, tool, X_profile, opts.seed)  # the sim's camera: the profile's, off nominal
-    F = {t: pose_from_xyzrpy(profile.tool(t).tcp) for t in names}
-    X_tool = invert(F[tool]) @ F[profile.camera.tool] @ X_cam_tool
+    X_tool = _on_tool(profile, tool, X_cam_tool)
     T_cam0 = pose_from_xyzrpy(profile.poses.calibration)
     T_board0 = pose_from_xyzrpy(profile.chessboard.pose)
     centre = board_centre(board)
@@ -1354,7 +1360,6 @@ def _prepare_resume(run_dir: Path, lock: RunLock, robot: str | None, speed_scale
     loaded = _profile_only(profile, path, lines)
     X_cam_tool, source = nominal_mounting(profile, path, serial or None)
     devices = _devices(opts, loaded, url, tool, X_cam_tool, opts.seed + 7919)
-    F = {t.name: pose_from_xyzrpy(t.tcp) for t in profile.tools}
     job = Job(
         opts=opts,
         check=False,
@@ -1365,7 +1370,7 @@ def _prepare_resume(run_dir: Path, lock: RunLock, robot: str | None, speed_scale
         url=url,
         tool=tool,
         board=board,
-        X_nominal=invert(F[tool]) @ F[profile.camera.tool] @ X_cam_tool,
+        X_nominal=_on_tool(profile, tool, X_cam_tool),
         nominal_source=source,
         T_base_cam0=T_cam0,
         T_base_board0=pose_from_xyzrpy(profile.chessboard.pose),
