@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 
 from drivers.world.scene import Box, Scene
@@ -53,3 +58,18 @@ def events(store) -> list[dict]:
 
     store._events.flush()
     return [json.loads(line) for line in (store.path / "events.jsonl").read_text().splitlines()]
+
+
+@contextlib.contextmanager
+def cli_process(command: list[str], cwd: str | Path) -> Iterator[subprocess.Popen]:
+    """A command-line process started with its output piped (text); killed if it still runs when the block ends,
+    and its pipes closed."""
+    proc = subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import re
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import serial
+from helpers import cli_process
 
 from drivers.emulators.marlin_firmware import (
     BUSY_LINE,
@@ -884,8 +884,7 @@ def test_cli_prints_its_device_serves_and_stops_on_sigterm(tmp_path):
     link = tmp_path / "ttyEXT0"
     emulator = "drivers.emulators.marlin_firmware"
     command = [sys.executable, "-m", emulator, "--time-scale", "0", "-v", "--link", str(link)]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with cli_process(command, REPO) as proc:
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
         reader.start()
@@ -904,12 +903,6 @@ def test_cli_prints_its_device_serves_and_stops_on_sigterm(tmp_path):
         assert proc.wait(timeout=5.0) == 0
         assert "M105" in proc.stderr.read()
         assert not link.exists()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
 
 
 def test_cli_refuses_bad_input(capsys):

@@ -18,7 +18,6 @@ import math
 import re
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fake_clock import FakeClock
+from helpers import cli_process
 
 from drivers.emulators.rapid_server import (
     FLAVOURS,
@@ -882,8 +882,7 @@ def test_stop_is_idempotent_and_start_twice_is_refused():
 def test_cli_prints_its_ports_serves_and_stops_on_sigterm(options, exchanges):
     command = [sys.executable, "-m", "drivers.emulators.rapid_server", "--port", "0", "--logger-port", "0"]
     command += ["--accept-delay", "0.01", "--time-scale", "0", *options, "-v"]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with cli_process(command, REPO) as proc:
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
         reader.start()
@@ -901,12 +900,6 @@ def test_cli_prints_its_ports_serves_and_stops_on_sigterm(options, exchanges):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=WAIT_S) == 0
         assert exchanges[0][0] in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
 
 
 def test_cli_refuses_bad_input(capsys):

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fake_clock import FakeClock
+from helpers import cli_process
 
 from drivers.emulators.ur_controller import (
     HOME_Q,
@@ -570,8 +571,7 @@ def test_ur_rtde_on_an_old_controller_reads_a_stale_register(version, has_functi
 def test_cli_prints_where_it_listens_serves_and_stops_on_sigterm():
     command = [sys.executable, "-m", "drivers.emulators.ur_controller", "--dashboard-port", "0", "--rtde-port", "0"]
     command += ["--script-ports", "0", "0", "0", "--version", "3.14.3", "--time-scale", "0", "-v"]
-    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with cli_process(command, REPO) as proc:
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()), daemon=True)
         reader.start()
@@ -583,12 +583,6 @@ def test_cli_prints_where_it_listens_serves_and_stops_on_sigterm():
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=WAIT_S) == 0
         assert "PolyscopeVersion" in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
 
 
 def test_cli_refuses_bad_input(capsys):
