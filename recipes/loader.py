@@ -23,40 +23,42 @@ Recipes and cell profiles are files people share, so what they make the cell rea
 from __future__ import annotations
 
 import csv
-import difflib
 import math
 import os
 import stat
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
 
 import numpy as np
-import yaml
-from pydantic import BaseModel, ValidationError
 
 from recipes.errors import Problem, RecipeError
-from recipes.schema import CameraSpec, CellProfile, MaterialsBlock, PrintTask, Recipe, task_camera
-from recipes.yaml_lines import Refused, column_of, line_of, load_yaml_with_lines
+from recipes.files import (  # the loader's interface too: the ``as`` names are re-exported
+    MAX_FILE_BYTES,
+    FileRefused,
+    dotted,
+    load_with_lines,
+    quote_text,
+    raise_problems,
+)
+from recipes.files import MAX_PROBLEMS as MAX_PROBLEMS
+from recipes.files import MAX_YAML_BYTES as MAX_YAML_BYTES
+from recipes.files import QUOTE_CHARS as QUOTE_CHARS
+from recipes.files import describe_read_error as describe_read_error
+from recipes.files import load_materials as load_materials
+from recipes.files import load_model as load_model
+from recipes.files import read_text_file as read_text_file
+from recipes.files import read_yaml as read_yaml
+from recipes.schema import CameraSpec, CellProfile, PrintTask, Recipe, task_camera
+from recipes.yaml_lines import column_of, line_of
 from vision.frame import MAX_FRAME_PIXELS, file_kind
 from vision.materials import Material
 from vision.profiles import MAX_RECORDING_POINTS
 from vision.surface import MAX_MESH_NODES, grid_nodes
 
-M = TypeVar("M", bound=BaseModel)
-
 #: The bundled examples (this package's folder: ``cells/``, the example recipes and toolpath), which any
 #: recipe may name.
 BUNDLED = Path(__file__).resolve().parent
-#: The largest data file (a toolpath or a path CSV, a calibration file) the cell reads for a recipe, bytes.
-MAX_FILE_BYTES = 50 * 2**20
-#: The largest YAML file (recipe, cell profile, materials, scene), bytes.
-MAX_YAML_BYTES = 2**20
-#: At most this many printable characters of a bad CSV line are quoted in a message.
-QUOTE_CHARS = 40
-#: At most this many problems are listed in one error (then how many more there are).
-MAX_PROBLEMS = 50
 #: At most this many points in one CSV file.
 MAX_CSV_POINTS = 1_000_000
 #: Folders a profile's ``data_dirs`` may not be, or be inside of.
@@ -67,61 +69,6 @@ MAX_MAP_CELLS = 16_000_000
 MAX_PRINT_MOVES = 200_000
 #: The most inner corners a side of a calibration chessboard (the examples: 9 x 6).
 MAX_BOARD_CORNERS = 100
-
-
-class FileRefused(OSError):
-    """A file the cell will not read: not a regular file, too large, binary, or outside the allowed folders.
-
-    An ``OSError`` (the file cannot be read), whose ``str`` is the reason, without the file's content.
-    """
-
-
-def read_text_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> str:
-    """The text of a regular file of at most ``limit`` bytes, UTF-8 without NUL bytes.
-
-    Raises ``FileNotFoundError`` (and the other ``OSError`` of opening it), :class:`FileRefused` for a special
-    file (checked on the opened descriptor, so a FIFO is never waited on), a file over ``limit`` or a binary
-    one, and ``UnicodeDecodeError`` for text that is not UTF-8.
-    """
-    if "\0" in str(path):
-        raise FileRefused("a path with a NUL character")
-    mode = os.stat(path)  # a socket or a device is refused before it is opened, a FIFO never waited on
-    if not stat.S_ISREG(mode.st_mode):
-        raise FileRefused(f"not a regular file ({file_kind(mode.st_mode)})")
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    with os.fdopen(fd, "rb") as fh:
-        mode = os.fstat(fh.fileno())
-        if not stat.S_ISREG(mode.st_mode):
-            raise FileRefused(f"not a regular file ({file_kind(mode.st_mode)})")
-        if mode.st_size > limit:
-            raise FileRefused(f"{mode.st_size} bytes, more than the {limit} a file may have")
-        data = fh.read(limit + 1)
-    if len(data) > limit:
-        raise FileRefused(f"more than the {limit} bytes a file may have")
-    if b"\0" in data:
-        raise FileRefused("a binary file, not text")
-    return data.decode("utf-8")
-
-
-def describe_read_error(exc: BaseException) -> str:
-    """Why a file cannot be read, in a few words, without its content."""
-    if isinstance(exc, FileNotFoundError):
-        return "no such file"
-    if isinstance(exc, FileRefused):
-        return f"refused: {exc}"
-    if isinstance(exc, UnicodeDecodeError):
-        return f"not UTF-8 text (byte {exc.start})"
-    if isinstance(exc, IsADirectoryError):
-        return "refused: not a regular file (a directory)"
-    if isinstance(exc, OSError):
-        return f"cannot read ({exc.strerror or type(exc).__name__})"
-    return f"cannot read ({type(exc).__name__})"
-
-
-def _quote(text: str, n: int = QUOTE_CHARS) -> str:
-    """At most ``n`` printable characters of ``text``, quoted."""
-    text = "".join(c if c.isprintable() else "?" for c in text)
-    return repr(text if len(text) <= n else text[: n - 3] + "...")
 
 
 def is_inside(path: Path, root: Path) -> bool:
@@ -149,144 +96,6 @@ def resolve_named_file(name: str, base: Path, roots: Sequence[Path]) -> Path:
 
 def _roots_text(roots: Sequence[Path]) -> str:
     return ", ".join(str(r) for r in roots)
-
-
-def _raise(problems: list[Problem]) -> None:
-    """Raise :class:`RecipeError` with ``problems`` (at most :data:`MAX_PROBLEMS`, each message cut to a
-    reasonable length), if there are any."""
-    if not problems:
-        return
-    shown = [
-        p if len(p.message) <= 300 else Problem(p.file, p.line, p.path, p.message[:297] + "...", p.column)
-        for p in problems[:MAX_PROBLEMS]
-    ]
-    if len(problems) > MAX_PROBLEMS:
-        shown.append(Problem(problems[0].file, None, "", f"and {len(problems) - MAX_PROBLEMS} more problems"))
-    raise RecipeError(shown)
-
-
-def _dotted(loc: tuple[object, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out
-
-
-def _data_path(data: object, loc: tuple, kind: str = "") -> tuple:
-    """The error location as a path in the data: without the tags pydantic adds for unions.
-
-    A last part that is not in the data is kept for a missing or an extra key (that key is the point).
-    """
-    out: list = []
-    node = data
-    for i, part in enumerate(loc):
-        if isinstance(node, dict) and part in node:
-            node = node[part]
-        elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
-            node = node[part]
-        elif i < len(loc) - 1 or kind not in ("missing", "extra_forbidden"):
-            continue  # a union tag ('pick_place') or a model name: not in the file
-        out.append(part)
-    return tuple(out)
-
-
-def load_model(path: str | Path, model: type[M]) -> M:
-    """Read ``path`` and validate it as ``model``; raise :class:`RecipeError` listing every problem."""
-    return _load_with_lines(path, model)[0]
-
-
-def read_yaml(path: str | Path) -> tuple[object, dict]:
-    """A YAML file's data and lines (:func:`recipes.yaml_lines.load_yaml_with_lines`), read as
-    :func:`read_text_file` reads (at most :data:`MAX_YAML_BYTES`); raises :class:`RecipeError` naming the file
-    (and the line and column of a YAML problem), never quoting it."""
-    name = str(path)
-    try:
-        text = read_text_file(path, MAX_YAML_BYTES)
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise RecipeError([Problem(name, None, "", describe_read_error(exc))]) from None
-    try:
-        return load_yaml_with_lines(text, name)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = mark.line + 1 if mark is not None else None
-        column = mark.column + 1 if mark is not None else None
-        msg = getattr(exc, "problem", None)
-        if isinstance(exc, yaml.reader.ReaderError):
-            msg = f"a character YAML does not allow (#x{exc.character:x})" if isinstance(exc.character, int) else None
-        msg = "".join(c if c.isprintable() else "?" for c in str(msg))[:200] if msg else "malformed"
-        what = "YAML refused" if isinstance(exc, Refused) else "not valid YAML"
-        raise RecipeError([Problem(name, line, "", f"{what}: {msg}", column)]) from None
-
-
-def _load_with_lines(path: str | Path, model: type[M]) -> tuple[M, dict]:
-    path = Path(path)
-    name = str(path)
-    data, lines = read_yaml(path)
-    if not isinstance(data, dict):
-        raise RecipeError([Problem(name, 1, "", f"expected a mapping at the top level, got {type(data).__name__}")])
-    try:
-        return model.model_validate(data), lines
-    except ValidationError as exc:
-        problems = []
-        for err in exc.errors():
-            loc = _data_path(data, tuple(err["loc"]), err["type"])
-            msg = err["msg"].removeprefix("Value error, ")
-            if err["type"] == "union_tag_invalid" and "_task_tag()" in msg:
-                tag = err["ctx"]["tag"]
-                msg = (
-                    "an inspect task needs inspect: fibre or tape"
-                    if tag.startswith("inspect/")
-                    else f"unknown task kind {tag!r}: a task's kind is pick_place, print, or inspect "
-                    "with inspect: fibre or tape"
-                )
-            if err["type"] == "extra_forbidden":
-                msg = _unknown_key(data, loc, model)
-            problems.append(Problem(name, line_of(lines, loc), _dotted(loc), msg))
-        _raise(problems)
-        raise RecipeError([Problem(name, None, "", "invalid")]) from None  # pragma: no cover - errors() is never empty
-
-
-def _schema_models() -> list[type[BaseModel]]:
-    """Every model of the schema (recipes, profiles, materials and their parts)."""
-    from recipes import schema
-
-    return [m for m in vars(schema).values() if isinstance(m, type) and issubclass(m, BaseModel) and m is not BaseModel]
-
-
-def _unknown_key(data: object, loc: tuple, model: type[BaseModel]) -> str:
-    """The message for an unknown key at ``loc``: which key, and the nearest field of the models the mapping it
-    is in can be (those that have every other key of that mapping), as a "did you mean"."""
-    key = loc[-1] if loc else "?"
-    node = data
-    for part in loc[:-1]:
-        try:
-            node = node[part]
-        except (KeyError, IndexError, TypeError):
-            node = None
-            break
-    present = set(node) if isinstance(node, dict) else set()
-    models = [set(m.model_fields) for m in _schema_models()]
-    rest = present - {key}
-    if len(loc) == 1:  # a top-level key: the file's own model
-        fields = set(model.model_fields)
-    else:
-        fields = set().union(*(names for names in models if rest and rest <= names))
-    if not fields:  # several unknown keys in one mapping: the models that have any of the others
-        fields = set().union(*(names for names in models if rest & names))
-    fields -= present
-    text = f"unknown key {_quote(str(key), 60)}"
-    close = difflib.get_close_matches(str(key), sorted(fields), n=1, cutoff=0.6) if isinstance(key, str) else []
-    if close:
-        return f"{text}: did you mean {close[0]!r}?"
-    return f"{text} (allowed here: {', '.join(sorted(fields))})" if 0 < len(fields) <= 24 else text
-
-
-def load_materials(path: str | Path) -> list[Material]:
-    """The material dictionary from the ``materials:`` block of a YAML file (a recipe, a scene, ...)."""
-    return load_model(path, MaterialsBlock).to_materials()
 
 
 @dataclass
@@ -326,9 +135,9 @@ def load_profile(path: str | Path) -> CellProfile:
 def load_profile_with_lines(path: str | Path) -> tuple[CellProfile, dict]:
     """:func:`load_profile`, and where each field is in the file."""
     path = Path(path)
-    profile, lines = _load_with_lines(path, CellProfile)
+    profile, lines = load_with_lines(path, CellProfile)
     problems = [_problem(path, lines, loc, msg) for loc, msg in camera_problems(profile)]
-    _raise(problems + _check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
+    raise_problems(problems + _check_profile_files(profile, path, lines) + _profile_costs(profile, path, lines))
     return profile, lines
 
 
@@ -358,7 +167,7 @@ def camera_problems(profile: CellProfile) -> list[tuple[tuple, str]]:
 
 def _problem(file: Path, lines: dict, loc: tuple, message: str) -> Problem:
     """A problem at the field ``loc`` of ``file``, with its line and column."""
-    return Problem(str(file), line_of(lines, loc), _dotted(loc), message, column_of(lines, loc))
+    return Problem(str(file), line_of(lines, loc), dotted(loc), message, column_of(lines, loc))
 
 
 def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[Problem]:
@@ -374,10 +183,10 @@ def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[
         except (OSError, RuntimeError, ValueError):
             d = None
         if d is None or not d.is_dir():
-            problems.append(_problem(path, lines, loc, f"data_dirs entry {_quote(entry, 80)} is not a folder"))
+            problems.append(_problem(path, lines, loc, f"data_dirs entry {quote_text(entry, 80)} is not a folder"))
         elif d == Path(d.anchor) or any(d == s or s in d.parents for s in SYSTEM_DIRS):
             problems.append(
-                _problem(path, lines, loc, f"data_dirs entry {_quote(entry, 80)}: refused, a system folder")
+                _problem(path, lines, loc, f"data_dirs entry {quote_text(entry, 80)}: refused, a system folder")
             )
         else:
             roots.append(d)
@@ -401,7 +210,7 @@ def _check_profile_files(profile: CellProfile, path: Path, lines: dict) -> list[
                     path,
                     lines,
                     loc,
-                    f"calibration file {_quote(cam.calibration, 80)}: {describe_read_error(exc)}"
+                    f"calibration file {quote_text(cam.calibration, 80)}: {describe_read_error(exc)}"
                     + (f" (allowed: {_roots_text(allowed)})" if isinstance(exc, FileRefused) else ""),
                 )
             )
@@ -448,14 +257,14 @@ def load_recipe(path: str | Path) -> LoadedRecipe:
     here (see the module docstring).
     """
     path = Path(path)
-    recipe, lines = _load_with_lines(path, Recipe)
+    recipe, lines = load_with_lines(path, Recipe)
     base = path.resolve().parent
     try:
         profile_path = resolve_named_file(recipe.cell, base, [base, BUNDLED])
     except FileRefused as exc:
         where = f"the recipe's folder and the bundled examples: {_roots_text([base, BUNDLED])}"
         raise RecipeError(
-            [_problem(path, lines, ("cell",), f"cell profile {_quote(recipe.cell, 80)}: refused: {exc} ({where})")]
+            [_problem(path, lines, ("cell",), f"cell profile {quote_text(recipe.cell, 80)}: refused: {exc} ({where})")]
         ) from None
     if not profile_path.exists():  # a special file is refused by load_profile
         raise RecipeError(
@@ -463,11 +272,11 @@ def load_recipe(path: str | Path) -> LoadedRecipe:
         )
     profile, profile_lines = load_profile_with_lines(profile_path)
     problems = [
-        Problem(str(path), line_of(lines, loc), _dotted(loc), msg)
+        Problem(str(path), line_of(lines, loc), dotted(loc), msg)
         for loc, msg in check_recipe_against_profile(recipe, profile)
     ]
     problems += _check_toolpaths(recipe, profile, path, lines)
-    _raise(problems)
+    raise_problems(problems)
     return LoadedRecipe(recipe, profile, path, profile_path, lines, profile_lines)
 
 
@@ -489,7 +298,7 @@ def _check_toolpaths(recipe: Recipe, profile: CellProfile, path: Path, lines: di
                         path,
                         lines,
                         loc,
-                        f"toolpath file {_quote(task.toolpath.csv, 80)}: refused: {exc} "
+                        f"toolpath file {quote_text(task.toolpath.csv, 80)}: refused: {exc} "
                         f"(the recipe's folder, the cell's data_dirs and the bundled examples: {_roots_text(allowed)})",
                     )
                 )
@@ -501,9 +310,7 @@ def _check_toolpaths(recipe: Recipe, profile: CellProfile, path: Path, lines: di
             except RecipeError as exc:
                 problems += [
                     (
-                        Problem(
-                            q.file, q.line, _dotted(loc), q.message, q.column
-                        )  # the CSV's line, the field naming it
+                        Problem(q.file, q.line, dotted(loc), q.message, q.column)  # the CSV's line, the field naming it
                         if q.file == str(file) and q.line
                         else q
                         if q.file != str(file)
@@ -668,7 +475,9 @@ def read_points_csv(path: str | Path, polylines: bool = False, quote: bool = Tru
             continue
         if polylines and header is None:
             if row is None or [h.strip().lower() for h in row] != ["polyline", "x", "y", "z"]:
-                got = f", got {_quote(line)}" if quote else " (the line is not quoted: the file is not the recipe's)"
+                got = (
+                    f", got {quote_text(line)}" if quote else " (the line is not quoted: the file is not the recipe's)"
+                )
                 raise RecipeError([Problem(name, n, "", f"expected the header polyline,x,y,z{got}")])
             header = row
             continue
@@ -696,7 +505,7 @@ def read_points_csv(path: str | Path, polylines: bool = False, quote: bool = Tru
             problems.append(Problem(name, None, "", _too_few(key, len(pts), polylines, quote)))
     if not lines and not refused:
         problems.append(Problem(name, None, "", "no points" if polylines else _too_few("", 0, polylines, quote)))
-    _raise(problems)
+    raise_problems(problems)
     return [np.array(p) for p in lines.values()]
 
 
@@ -710,8 +519,8 @@ def _numbers(cells: list[str]) -> bool:
 
 def _row_problem(line: str, row: list[str], cells: list[str], polylines: bool, quote: bool = True) -> str | None:
     """What is wrong with a row of :func:`read_points_csv` (``line`` its text, ``cells`` its x, y, z), or None;
-    the line is quoted (:func:`_quote`) only with ``quote``."""
-    got = f", got {_quote(line)}" if quote else ""
+    the line is quoted (:func:`recipes.files.quote_text`) only with ``quote``."""
+    got = f", got {quote_text(line)}" if quote else ""
     if polylines and len(row) != 4:
         return f"expected 4 columns, got {len(row)}"
     if not _numbers(cells):
@@ -726,7 +535,7 @@ def _row_problem(line: str, row: list[str], cells: list[str], polylines: bool, q
 
 def _too_few(key: str, n: int, polylines: bool, quote: bool = True) -> str:
     if polylines:
-        return f"polyline {_quote(key) if quote else 'of the file'} has {n} point; 2 or more needed"
+        return f"polyline {quote_text(key) if quote else 'of the file'} has {n} point; 2 or more needed"
     return f"a path needs at least two x,y,z points, found {n}"
 
 
@@ -757,7 +566,7 @@ def toolpath_of(task: PrintTask, recipe_path: str | Path) -> list[np.ndarray]:
             file = resolve_named_file(task.toolpath.csv, base, [base, BUNDLED])
         except FileRefused as exc:
             raise RecipeError(
-                [Problem(str(recipe_path), None, "toolpath.csv", f"{_quote(str(task.toolpath.csv), 80)}: {exc}")]
+                [Problem(str(recipe_path), None, "toolpath.csv", f"{quote_text(str(task.toolpath.csv), 80)}: {exc}")]
             ) from None
         quote = True
     return read_toolpath_csv(file, quote=quote)

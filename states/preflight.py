@@ -39,10 +39,10 @@ from drivers.safety import workspace_problem
 from recipes.errors import Problem, RecipeError
 from recipes.loader import (
     LoadedRecipe,
-    _dotted,
-    _raise,
+    dotted,
     load_profile_with_lines,
     load_recipe,
+    raise_problems,
     toolpath_of,
 )
 from recipes.schema import CameraSpec, CellProfile, FillRows, PickPlaceTask, task_camera
@@ -101,7 +101,7 @@ class _Report:
             file, lines = self.loaded.recipe_path, self.loaded.lines
         else:
             file, lines = self.profile_path, self.profile_lines
-        self.problems.append(Problem(str(file), line_of(lines, loc), _dotted(loc), message))
+        self.problems.append(Problem(str(file), line_of(lines, loc), dotted(loc), message))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -111,7 +111,7 @@ def load_checked(path: str | Path) -> LoadedRecipe:
     """The recipe at ``path`` loaded and its whole plan checked; raises :class:`RecipeError` with every
     problem (see the module docstring)."""
     loaded = load_recipe(path)
-    _raise(check_plan(loaded))
+    raise_problems(check_plan(loaded))
     return loaded
 
 
@@ -140,7 +140,7 @@ def check_profile(path: str | Path) -> CellProfile:
     flange_cams = _flange_cams(report, profile, path)
     for move in profile_moves(profile, flange_cams, [t.name for t in profile.tools]):
         _check_move(report, profile, move)
-    _raise(report.problems)
+    raise_problems(report.problems)
     return profile
 
 
@@ -663,7 +663,7 @@ def _check_clash(report: _Report, part: _Planned, others: list[_Planned]) -> Non
             report.add(
                 "recipe",
                 part.loc,
-                f"{part.what}: the {part.material.name} takes {how} {_dotted(o.loc)} ({o.what}, planned before "
+                f"{part.what}: the {part.material.name} takes {how} {dotted(o.loc)} ({o.what}, planned before "
                 f"it) at the same height",
                 kind="clash",
             )

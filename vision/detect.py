@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.signal import find_peaks
 
 from vision.camera import D435_BASELINE_MM, base_height_map, fit_plane, rays_for_pixels
 from vision.frame import Frame
@@ -524,7 +523,7 @@ def _estimate_table_z(z: np.ndarray) -> float:
     edges = np.arange(lo - 3.0, hi + 4.0, 1.0)
     hist, edges = np.histogram(z, bins=edges)
     smooth = np.convolve(hist, np.ones(3) / 3, mode="same")
-    peaks, _ = find_peaks(smooth)
+    peaks = _local_maxima(smooth)
     if peaks.size == 0:
         return float(np.median(z))
     mass = np.array([hist[max(0, k - 6) : k + 7].sum() for k in peaks])
@@ -533,6 +532,26 @@ def _estimate_table_z(z: np.ndarray) -> float:
     peak = 0.5 * (edges[k] + edges[k + 1])
     near = z[np.abs(z - peak) < 5.0]
     return float(np.median(near)) if near.size else float(peak)
+
+
+def _local_maxima(x: np.ndarray) -> np.ndarray:
+    """Indices of the local maxima of ``x``: higher than both neighbours, a flat top at its middle.
+
+    What ``scipy.signal.find_peaks(x)`` returns with no conditions, without importing ``scipy.signal``
+    (half a second of start-up for ``cell detect``). The ends of ``x`` are never maxima.
+
+    >>> _local_maxima(np.array([0, 2, 1, 3, 3, 3, 0, 1]))
+    array([1, 4])
+    """
+    x = np.asarray(x)
+    if x.size < 3:
+        return np.zeros(0, dtype=np.intp)
+    starts = np.flatnonzero(np.r_[True, x[1:] != x[:-1]])  # runs of equal values
+    ends = np.r_[starts[1:], x.size] - 1
+    v = x[starts]
+    inner = np.arange(1, v.size - 1)
+    top = inner[(v[inner] > v[inner - 1]) & (v[inner] > v[inner + 1])]
+    return ((starts[top] + ends[top]) // 2).astype(np.intp)
 
 
 def _quadrilateral(contour: np.ndarray) -> np.ndarray | None:

@@ -15,27 +15,37 @@ array([100.,   0., 500., 180.,   0.,  90.])
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
+# SciPy's rotations are imported where they are used, not here: every command imports this module, and
+# ``scipy.spatial`` costs a third of a second of start-up (``cell detect`` uses no rotation at all).
 
 
 def make_pose(R: np.ndarray | Rotation, t: Sequence[float] | np.ndarray) -> np.ndarray:
     """Build a 4x4 transform from a rotation (3x3 matrix or ``Rotation``) and a translation (mm)."""
     T = np.eye(4)
-    T[:3, :3] = R.as_matrix() if isinstance(R, Rotation) else np.asarray(R, dtype=float)
+    T[:3, :3] = R.as_matrix() if hasattr(R, "as_matrix") else np.asarray(R, dtype=float)
     T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
     return T
 
 
 def pose_from_xyzrpy(values: Sequence[float] | np.ndarray) -> np.ndarray:
     """``[x, y, z, roll, pitch, yaw]`` (mm, degrees, fixed-axis XYZ) -> 4x4 transform."""
+    from scipy.spatial.transform import Rotation
+
     v = np.asarray(values, dtype=float).reshape(6)
     return make_pose(Rotation.from_euler("xyz", v[3:], degrees=True), v[:3])
 
 
 def pose_to_xyzrpy(T: np.ndarray) -> np.ndarray:
     """4x4 transform -> ``[x, y, z, roll, pitch, yaw]`` (mm, degrees, fixed-axis XYZ)."""
+    from scipy.spatial.transform import Rotation
+
     T = np.asarray(T, dtype=float)
     rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
     return np.concatenate([T[:3, 3], rpy])
@@ -56,6 +66,8 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Translation (mm) and rotation angle (degrees) between two poses of the same frame."""
+    from scipy.spatial.transform import Rotation
+
     dT = invert(T_a) @ np.asarray(T_b, dtype=float)
     angle = Rotation.from_matrix(dT[:3, :3]).magnitude()
     return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(np.degrees(angle))

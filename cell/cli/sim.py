@@ -94,11 +94,11 @@ def _cmd_sim_frame(args: argparse.Namespace) -> int:
 
 
 def _load_scene(path: str):
-    """A scene file, read as recipes are (:func:`recipes.loader.read_yaml`: a regular file of YAML within the
+    """A scene file, read as recipes are (:func:`recipes.files.read_yaml`: a regular file of YAML within the
     loader's limits), then built (:func:`drivers.world.scene.scene_from_dict`); any problem is a SceneError."""
     from drivers.world.scene import SceneError, scene_from_dict
     from recipes.errors import RecipeError
-    from recipes.loader import read_yaml
+    from recipes.files import read_yaml
 
     try:
         data, _lines = read_yaml(path)
@@ -143,7 +143,7 @@ def _scene_problem(scene) -> str | None:
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
-    from recipes.loader import load_materials
+    from recipes.files import load_materials
     from vision.detect import DetectionParams, detect_materials
     from vision.frame import Frame
 

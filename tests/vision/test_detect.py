@@ -125,3 +125,20 @@ def test_empty_table_gives_no_detections(cladding):
     render = Renderer(scene_of()).render(looking_down(), seed=3)
     result = detect_materials(render.frame, cladding)
     assert result.detections == [] and result.rejections == []
+
+
+def test_table_height_peaks_are_scipys_local_maxima():
+    """``vision.detect`` finds the height histogram's peaks without importing SciPy's signal package (half a
+    second of start-up): the same indices as ``scipy.signal.find_peaks`` with no conditions, flat tops and
+    ends included."""
+    from scipy.signal import find_peaks
+
+    from vision.detect import _local_maxima
+
+    rng = np.random.default_rng(7)
+    for n in range(0, 60):
+        for _ in range(20):
+            x = rng.integers(0, 4, size=n).astype(float)
+            if n and rng.random() < 0.5:
+                x = np.convolve(x, np.ones(3) / 3, mode="same")
+            assert _local_maxima(x).tolist() == find_peaks(x)[0].tolist(), x
