@@ -2,8 +2,9 @@
 
 A run folder holds ``run.json`` (what was run: recipe, seed, sim or not, injected faults),
 ``checkpoint.json`` (the progress after every transition and, in a dry run, the sim world at that moment,
-in one atomic write, so a kill at any instant leaves the two consistent and a resumed dry run continues
-in the same world), ``run.lock`` (the owner's lock and PID), the event log, the artifacts and
+as one record, so a kill at any instant leaves the two consistent and a resumed dry run continues in the
+same world; while the run goes, ``checkpoint.jsonl`` holds what changed since the whole record was last
+written, :mod:`cell.journal`), ``run.lock`` (the owner's lock and PID), the event log, the artifacts and
 ``summary.json``.
 """
 
@@ -27,6 +28,7 @@ from cell.devices import (
     parse_robot_url,
     start_devices,
 )
+from cell.journal import CheckpointWriter, read_checkpoint
 from cell.machine import CellMachine
 from cell.report import CARRIED_TRUTH, ProgressLine, Resumed, carried_truth, live_line, summarise
 from cell.runs import RunError, RunLock, RunStore, write_json_atomic
@@ -87,8 +89,9 @@ def _execute(
         truth.update(resumed.sim_truth)
     t0 = time.monotonic()
     store.clock = (lambda: world.clock_s) if world is not None else (lambda: time.monotonic() - t0)
-    checkpoint = _checkpointer(store, progress, world, lambda: _carried(ctx, truth))
-    ctx.commit = lambda: checkpoint(store.state)  # an irreversible act's intent, before the act
+    writer = CheckpointWriter(store.path)
+    checkpoint = _checkpointer(writer, progress, world, lambda: _carried(ctx, truth))
+    ctx.commit = lambda: checkpoint(store.state, durable=True)  # an irreversible act's intent, before the act
     line = ProgressLine(loaded, progress, "sim" if world is not None else "t", store.clock)
 
     def on_transition(t: dict) -> None:
@@ -117,6 +120,7 @@ def _execute(
         summary["stopped_by"] = signal.Signals(stops.first).name
     truth.update(carried_truth(summary))  # what a resume cannot score again, carried in the checkpoint
     checkpoint(final)
+    writer.close()  # the whole record, synced: the folder of a finished run holds checkpoint.json alone
     store.write_json("summary.json", summary)
     store.event("summary", **{k: v for k, v in summary.items() if k != "run_dir"})
     store.close()
@@ -124,17 +128,18 @@ def _execute(
 
 
 def _checkpointer(
-    store: RunStore, progress: Progress, world: SimWorld | None, carried: Callable[[], dict]
-) -> Callable[[str], None]:
-    """Writes ``checkpoint.json``: the state, the progress, the reports of the tasks done (``carried()``: what a
-    resumed run's summary takes over, :func:`_carried`) and, in a dry run, the sim world, in one atomic write
-    (never one without the other, whenever the process is killed)."""
+    writer: CheckpointWriter, progress: Progress, world: SimWorld | None, carried: Callable[[], dict]
+) -> Callable[..., None]:
+    """Checkpoints the state, the progress, the reports of the tasks done (``carried()``: what a resumed run's
+    summary takes over, :func:`_carried`) and, in a dry run, the sim world, as one record (never one without the
+    other, whenever the process is killed), through ``writer`` (:mod:`cell.journal`: what changed, synced to the
+    disk when ``durable``)."""
 
-    def checkpoint(state: str) -> None:
+    def checkpoint(state: str, durable: bool = False) -> None:
         record = {"state": state, "progress": progress.to_json(), "carried": carried()}
         if world is not None:
             record["world"] = world.to_json()
-        write_json_atomic(store.path / "checkpoint.json", record)
+        writer.write(record, durable)
 
     return checkpoint
 
@@ -328,7 +333,7 @@ def _resume(
 ) -> RunResult:
     info = read_run_file(run_dir, "run.json")
     check_run_info(run_dir, info)
-    ckpt = read_run_file(run_dir, "checkpoint.json")
+    ckpt = read_checkpoint(run_dir, read_run_file)
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("progress"), dict):
         raise RunError(f"{run_dir}: damaged run files (run.json or checkpoint.json is not a run's record)")
     if not isinstance(ckpt.get("state"), str):

@@ -53,9 +53,31 @@ def finite_json(v: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
+def _plain(v: Any) -> Any:
+    """What the JSON encoder cannot take itself, as what it can (the fast path of :func:`json_text`)."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
 def json_text(obj: Any, indent: int | None = None) -> str:
     """Strict JSON text of ``obj`` (:func:`finite_json`): what the cell writes everywhere (summaries, event
-    logs, checkpoints, ``--json`` outputs)."""
+    logs, checkpoints, ``--json`` outputs).
+
+    Without ``indent``, the standard library's C encoder takes ``obj`` as it is, NumPy values and paths turned
+    into plain ones as it meets them; only data holding a NaN or an infinity, or a mapping key that is not
+    text, goes through :func:`finite_json` (a walk in Python, several times slower). The text is the same (keys
+    ``True``, ``False`` and ``None`` aside, which the encoder spells ``true``, ``false`` and ``null``).
+    """
+    if indent is None:
+        try:
+            return json.dumps(obj, allow_nan=False, default=_plain)
+        except (ValueError, TypeError):
+            pass  # a NaN or an infinity (ValueError), a key the encoder refuses (TypeError): the slow path
     return json.dumps(finite_json(obj), indent=indent, allow_nan=False)
 
 
