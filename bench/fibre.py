@@ -8,7 +8,7 @@ orientations) on the same frames:
   3-10 yarns/cm, profiles, gaps, float boundaries, per-system sheen, streaks, crimp, carbon, glass, aramid,
   blur, noise, JPEG, lighting gradients) on a flat panel tilted up to 30 degrees, rendered at 5, 7, 9 and 12
   pixels a yarn (640 x 480 frames, the lens chosen for the resolution, 300 mm away). One JSON line per
-  family and resolution, for the tuning seeds (0-2 of every family) and, separately, the held-out set
+  family and resolution, for the tuning seeds (0-7 of every family) and, separately, the held-out set
   (seeds 5000-5002 of :data:`~drivers.world.textile.HELD_OUT_SEEDS`, 5000-5099, of every family), which no
   parameter was tuned on nor looked at while tuning (the first round's held-out seeds, 1000-1099 and
   every seed of the 3/1 twill and the 8-harness satin, were looked at: they are tuning seeds now): on elements ranked
@@ -24,9 +24,10 @@ The per-family tables (each method side by side) go to stderr. The last line is 
 angles <= 1 deg) at every resolution, coverage >= 50 %, <= 0.5 s for the 2000-element frame and <= 2 s for the
 whole process.
 
-Usage: ``.venv/bin/python bench/fibre.py [quick] [tuning] [families] [project] [timing]`` (quick: fewer
-seeds and cases; tuning: the tuning seeds only, no held-out rows, for tuning; the parts named, default all
-three).
+Usage: ``.venv/bin/python bench/fibre.py [quick] [tuning] [families] [project] [timing] [family=F,...]
+[res=R,...]`` (quick: fewer seeds and cases; tuning: the tuning seeds only, no held-out rows, for tuning; the
+parts named, default all three; ``family=ud,ncf``: those families only, ``res=5,7``: those pixels a yarn
+only: ``bench/fibre.py tuning families family=ud res=5`` ranks a change on one family in under a minute).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ TARGETS = {
     "process_seconds_per_frame": 2.0,
 }
 RESOLUTIONS = (5.0, 7.0, 9.0, 12.0)  # pixels a yarn
-TUNING = range(0, 3)  # the tuning seeds the benchmark shows (of every family)
+TUNING = range(0, 8)  # the tuning seeds the benchmark shows (of every family; 0-2 until the third round)
 HELD_OUT = HELD_OUT_SEEDS[:3]  # 5000-5002
 CAMERAS = {"1920x1080": (1920, 1080, 1364.0), "1280x720": (1280, 720, 909.0)}
 
@@ -290,16 +291,22 @@ def _pool(runs: list[dict], method: str) -> dict:
 
 
 def main(
-    quick: bool = False, parts: tuple[str, ...] = ("families", "project", "timing"), held_out: bool = True
+    quick: bool = False,
+    parts: tuple[str, ...] = ("families", "project", "timing"),
+    held_out: bool = True,
+    only: tuple[str, ...] = (),
+    resolutions: tuple[float, ...] = RESOLUTIONS,
 ) -> dict:
+    """``only``: these families alone (all if empty); ``resolutions``: pixels a yarn."""
     summary: dict = {"benchmark": "fibre", "targets": TARGETS}
     if "families" in parts:
-        tuning = [f for f in FAMILIES if f not in HELD_OUT_FAMILIES]
+        chosen = [f for f in FAMILIES if not only or f in only]
+        tuning = [f for f in chosen if f not in HELD_OUT_FAMILIES]
         sets = [("tuning", TUNING[:1] if quick else TUNING, tuning)]
         if held_out:
-            sets.append(("held_out", HELD_OUT[:1] if quick else HELD_OUT, FAMILIES))
+            sets.append(("held_out", HELD_OUT[:1] if quick else HELD_OUT, chosen))
         for label, seeds, families in sets:
-            recs = family_runs(list(seeds), families)
+            recs = family_runs(list(seeds), families, resolutions)
             for rec in recs:
                 print(json.dumps({"part": f"families/{label}", **rec, "met": _met(rec)}), flush=True)
             print(table(label, recs), file=sys.stderr, flush=True)
@@ -339,7 +346,27 @@ def main(
     return summary
 
 
+def _parse(args: list[str]) -> dict:
+    """The command line's words as :func:`main`'s arguments (see the module docstring)."""
+    known = ("quick", "tuning", "families", "project", "timing")
+    out: dict = {"quick": "quick" in args, "held_out": "tuning" not in args}
+    out["parts"] = tuple(a for a in args if a in ("families", "project", "timing")) or ("families", "project", "timing")
+    for a in args:
+        key, _, value = a.partition("=")
+        if key == "family" and value:
+            bad = [f for f in value.split(",") if f not in FAMILIES]
+            if bad:
+                raise SystemExit(f"bench/fibre.py: unknown family {', '.join(bad)} (one of {', '.join(FAMILIES)})")
+            out["only"] = tuple(value.split(","))
+        elif key == "res" and value:
+            try:
+                out["resolutions"] = tuple(float(v) for v in value.split(","))
+            except ValueError:
+                raise SystemExit(f"bench/fibre.py: res= takes pixels a yarn, comma-separated, got {value!r}") from None
+        elif a not in known:
+            raise SystemExit(f"bench/fibre.py: unknown argument {a!r} (see the module docstring)")
+    return out
+
+
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    chosen = tuple(a for a in args if a in ("families", "project", "timing")) or ("families", "project", "timing")
-    print(json.dumps({"part": "summary", **main(quick="quick" in args, parts=chosen, held_out="tuning" not in args)}))
+    print(json.dumps({"part": "summary", **main(**_parse(sys.argv[1:]))}))

@@ -18,7 +18,9 @@ its harmonics, while the floats' coarser patterns lie off those lines or below t
 1. the histogram's peaks (low thresholds: up to 6) are the candidate systems;
 2. the power spectrum of each element's window (1.5 elements, Hann-windowed, zero-padded) is read along
    each candidate's normal; the view's yarn frequency is a vote of the candidates' fundamentals, weighted
-   by the gradients behind them, and each patch's is its strongest candidate's near that;
+   by the gradients behind them, and each patch's is its strongest candidate's near that (where stitching
+   threads' comb hid the yarns from that vote, their clean fundamentals, counted once each, show the
+   yarns' frequency well beyond it, and a view that reads one system there is read at it);
 3. a candidate is a system when its line has its peak in the band about the yarn frequency and stays
    clean below it (``PEAKNESS``); the second system of a weave is the strongest other clean line at least
    ``MIN_WOVEN_DEG`` from the first, searched also about 90 degrees from it in the spectrum (a satin's
@@ -26,7 +28,8 @@ its harmonics, while the floats' coarser patterns lie off those lines or below t
    candidates 40-80 degrees apart, each with its peak in the band, are a braid (its cyclic interlacing puts
    peaks at a third of the yarn frequency on its lines);
 4. the angles are the histogram's structure-tensor refinement about the chosen directions; each result
-   carries the yarn spacing found. Where the lattice shows nothing clean, the histogram's reading stands.
+   carries the yarn spacing found. Where the lattice shows nothing clean, the histogram's reading stands,
+   held to the number of systems most of the view's lattice readings agree on.
 
 Angles are in degrees in (-90, 90], counter-clockwise from the patch's x axis (image columns) towards
 its -y axis (image rows up), i.e. as seen with y up; this module works on rectified patches, whose axes
@@ -340,12 +343,26 @@ CHECKER_BAND = np.linspace(0.62, 0.8, 5)
 #: peaks on the diagonals of its cells: read the wrong way round, its axes would look like a checkerboard's
 #: diagonals).
 BOARD = 8.0
+#: ... whose angles are the lattice's, unless the histogram's refined ones are all within this of them.
+BOARD_AGREE_DEG = 3.0
 CHECKER_DEG = 6.0  # ... and the second system is then taken within this of 90 degrees from the first
 #: The two systems of a woven or stitched fabric are at least this far apart (90 less the largest shear).
 MIN_WOVEN_DEG = 65.0
 #: The view's yarn frequency is the finest peak of the vote of the patches' fundamentals with at least this
 #: fraction of the vote's highest.
 VOTE_FINEST = 0.5
+#: Stitching (see :func:`lattice_directions_stack`): the view is read at the finest peak of the clean
+#: fundamentals' vote (with at least ``STITCH_VOTE`` of its highest) where that lies at least ``STITCH_RATIO``
+#: times beyond the vote's; an element's strongest candidate is the stitching's comb where its fundamental is
+#: at most ``STITCH_COMB`` of the yarn frequency; that reading stands where at least ``STITCH_UD`` of the
+#: elements read one system.
+STITCH_VOTE = 0.25
+STITCH_RATIO = 2.2
+STITCH_COMB = 0.6
+STITCH_UD = 0.6
+#: A histogram reading is held to the view's number of systems where that many of its lattice readings, of
+#: at least so many patches, agree on it (:func:`_agree`).
+AGREE = (0.8, 10)
 _RADII = 32  # samples along a line of the spectrum
 _HYPOTHESES = np.arange(-12.0, 12.1, 2.0)  # offsets (deg) searched about 90 and +-60 degrees from the first system
 _CHUNK = 1024  # patches a batch (bounds the memory of the spectra)
@@ -625,85 +642,182 @@ def lattice_directions_stack(
     # the view's yarn frequency: a vote over the patches of their strong candidates' fundamentals, each
     # weighted by the gradients behind it (edges run along the yarns: the floats' coarser patterns, a
     # twill's diagonal, a satin's binding points, hold much power in the spectrum but few edges)
-    fr, _ = _fundamental(np.where(np.isfinite(phi)[..., None], lines, 0.0), radii)
-    at = np.clip(np.searchsorted(radii, fr), 0, len(radii) - 1)
+    # (each line's fundamental with its power weighted by the radius, halfway to the gradients' spectrum: the
+    # yarns' edges hold the gradients, a float pattern's coarser period more of the image's power)
+    fin = np.isfinite(phi)[..., None]
+    fr, fp = _fundamental(np.where(fin, lines, 0.0), radii)
+    at = np.clip(np.searchsorted(radii, _fundamental(np.where(fin, lines * radii, 0.0), radii)[0]), 0, len(radii) - 1)
+    at_image = np.clip(np.searchsorted(radii, fr), 0, len(radii) - 1)
     peak_w = height / np.maximum(height.max(axis=1, keepdims=True), 1e-20)
     vote = np.bincount(at.ravel(), np.where(peak_w >= 0.3, peak_w, 0.0).ravel(), len(radii))
     vote = np.convolve(vote, [0.5, 1.0, 0.5], mode="same")
     r_view = float(radii[_finest_peak(vote, VOTE_FINEST)])
-    chosen, r_tile, _ = _lattice_select(phi, lines, radii, r_view, 1, s)
-    # about the first system: the lattice's hypotheses (a second at about 90 degrees, a braid's at +-60),
-    # of each group of offsets the direction with the strongest peak in the band
-    first = np.array([phi[i, ch[0]] if ch else np.nan for i, ch in enumerate(chosen)])
-    hyp = np.concatenate([first[:, None] + d + _HYPOTHESES[None, :] for d in (90.0, 60.0, -60.0)], axis=1) % 180.0
-    hv = lines_of(hyp, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
-    m = len(_HYPOTHESES)
-    pick = np.argmax(hv.reshape(e, 3, m), axis=2)  # (E, 3)
-    hyp_phi = hyp.reshape(e, 3, m)[np.arange(e)[:, None], np.arange(3)[None, :], pick]
-    with np.errstate(invalid="ignore"):
-        near = np.nanmin(_circ(hyp_phi[:, :, None], phi[:, None, :]), axis=2, initial=90.0) < 3.0
-    hyp_phi = np.where(near, np.nan, hyp_phi)
-    hyp_lines = lines_of(hyp_phi, radii)
-    phi = np.concatenate([phi, hyp_phi], axis=1)
-    lines = np.concatenate([lines, hyp_lines], axis=1)
-    strong = np.concatenate([strong, np.zeros(hyp_phi.shape, bool)], axis=1)
-    # a plain weave whose systems differ in brightness is a checkerboard of floats: its strongest lattice peaks
-    # lie on both diagonals between the systems, at 1 / sqrt(2) of the yarn frequency (a twill or a satin has
-    # its float lattice on one oblique line only), and its yarns' own lines are faint
-    offs = np.arange(-6.0, 6.1, 3.0)
-    diag = (np.nan_to_num(first)[:, None, None] + np.array([45.0, -45.0])[None, :, None] + offs[None, None, :]) % 180.0
-    dv = lines_of(diag.reshape(e, -1), CHECKER_BAND, r_tile).max(axis=2).reshape(e, 2, len(offs)).max(axis=2)
-    pf = lines_of(np.nan_to_num(first)[:, None], np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)[:, 0]
-    checker = np.isfinite(first) & (dv.min(axis=1) >= CHECKER * pf)
-    around = (np.nan_to_num(first)[:, None] + np.arange(0.0, 180.0, 15.0)[None, :]) % 180.0
-    band = lines_of(around, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
-    # a histogram candidate (edges run along it) against the band's lower quartile, a direction only the
-    # spectrum suggests against its median
-    floor = np.where(
-        np.arange(phi.shape[1])[None, :] < height.shape[1],
-        np.percentile(band, FLOOR_PERCENTILE[0], axis=1)[:, None],
-        np.percentile(band, FLOOR_PERCENTILE[1], axis=1)[:, None],
+    # stitching or binder threads (a UD's, at 45 or 90 degrees to its yarns) are sparse, bright, thin lines: their
+    # comb of harmonics may carry the strongest edges and set the vote at a fraction of the yarn frequency.
+    # The candidates' clean fundamentals (no power over ``_BELOW`` of them), each counted once whatever its
+    # edges, vote again: where their finest peak lies ``STITCH_RATIO`` times beyond the view's, the view is read
+    # at that frequency too (below)
+    r_stitch = None
+    below = (radii[None, None, :] >= _BELOW[0] * fr[..., None]) & (radii[None, None, :] <= _BELOW[1] * fr[..., None])
+    clean = fp > PEAKNESS * np.max(np.where(below, lines, 0.0), axis=2)
+    fine_vote = np.bincount(at_image.ravel(), ((peak_w >= 0.1) & clean).ravel().astype(float), len(radii))
+    r_fine = float(radii[_finest_peak(np.convolve(fine_vote, [0.5, 1.0, 0.5], mode="same"), STITCH_VOTE)])
+    if r_fine >= STITCH_RATIO * r_view:
+        r_stitch = r_fine
+    phi0, lines0, strong0 = phi, lines, strong
+
+    def read(r_view: float, view_stitched: bool) -> list[FibreResult]:
+        """Every patch read at the view's yarn frequency ``r_view`` (``view_stitched``: one the stitching's
+        comb had hidden)."""
+        phi, lines, strong = phi0, lines0, strong0
+        chosen, r_tile, _ = _lattice_select(phi, lines, radii, r_view, 1, s)
+        # about the first system: the lattice's hypotheses (a second at about 90 degrees, a braid's at +-60),
+        # of each group of offsets the direction with the strongest peak in the band
+        first = np.array([phi[i, ch[0]] if ch else np.nan for i, ch in enumerate(chosen)])
+        hyp = np.concatenate([first[:, None] + d + _HYPOTHESES[None, :] for d in (90.0, 60.0, -60.0)], axis=1) % 180.0
+        hv = lines_of(hyp, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
+        m = len(_HYPOTHESES)
+        pick = np.argmax(hv.reshape(e, 3, m), axis=2)  # (E, 3)
+        hyp_phi = hyp.reshape(e, 3, m)[np.arange(e)[:, None], np.arange(3)[None, :], pick]
+        with np.errstate(invalid="ignore"):
+            near = np.nanmin(_circ(hyp_phi[:, :, None], phi[:, None, :]), axis=2, initial=90.0) < 3.0
+        hyp_phi = np.where(near, np.nan, hyp_phi)
+        hyp_lines = lines_of(hyp_phi, radii)
+        phi = np.concatenate([phi, hyp_phi], axis=1)
+        lines = np.concatenate([lines, hyp_lines], axis=1)
+        strong = np.concatenate([strong, np.zeros(hyp_phi.shape, bool)], axis=1)
+        # a plain weave whose systems differ in brightness is a checkerboard of floats: its strongest lattice peaks
+        # lie on both diagonals between the systems, at 1 / sqrt(2) of the yarn frequency (a twill or a satin has
+        # its float lattice on one oblique line only), and its yarns' own lines are faint
+        offs = np.arange(-6.0, 6.1, 3.0)
+        diag = (
+            np.nan_to_num(first)[:, None, None] + np.array([45.0, -45.0])[None, :, None] + offs[None, None, :]
+        ) % 180.0
+        dv = lines_of(diag.reshape(e, -1), CHECKER_BAND, r_tile).max(axis=2).reshape(e, 2, len(offs)).max(axis=2)
+        pf = lines_of(np.nan_to_num(first)[:, None], np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)[:, 0]
+        checker = np.isfinite(first) & (dv.min(axis=1) >= CHECKER * pf)
+        around = (np.nan_to_num(first)[:, None] + np.arange(0.0, 180.0, 15.0)[None, :]) % 180.0
+        band = lines_of(around, np.linspace(BAND[0], BAND[1], 5), r_tile).max(axis=2)
+        # a histogram candidate (edges run along it) against the band's lower quartile, a direction only the
+        # spectrum suggests against its median
+        floor = np.where(
+            np.arange(phi.shape[1])[None, :] < height.shape[1],
+            np.percentile(band, FLOOR_PERCENTILE[0], axis=1)[:, None],
+            np.percentile(band, FLOOR_PERCENTILE[1], axis=1)[:, None],
+        )
+        chosen, r_tile, weakest = _lattice_select(phi, lines, radii, r_view, max_systems, s, strong, floor, checker)
+        found = np.array([bool(ch) and textured[i] for i, ch in enumerate(chosen)])
+        # one system only where the histogram agrees: its direction must be one of the histogram's main peaks
+        # (a checkerboard of floats without a yarn grid shows one clean diagonal line; its edges do not)
+        # (in a stitched view, where the element's strongest edges are the stitching's comb, a fundamental at
+        # most ``STITCH_COMB`` of the yarn frequency, any histogram candidate of 0.15 of the highest counts)
+        stitched = view_stitched & (fr[:, 0] <= STITCH_COMB * r_tile)
+        main_h = np.where(stitched[:, None], 0.15, 0.5) * height.max(axis=1, keepdims=True)
+        main = np.where(height >= main_h, phi[:, : height.shape[1]], np.nan)
+        for i, ch in enumerate(chosen):
+            if found[i] and len(ch) == 1:
+                with np.errstate(invalid="ignore"):
+                    found[i] = bool(np.nanmin(_circ(main[i], phi[i, ch[0]]), initial=90.0) <= 6.0)
+        chosen = [ch if found[i] else [] for i, ch in enumerate(chosen)]
+        dirs = [[float(phi[i, j]) for j in ch] for i, ch in enumerate(chosen)]
+        if max_systems >= 2:
+            board, board_r, board_deg = _checkerboard(phi, lines, lines_of, lines_at, radii)
+            for i in np.flatnonzero(board & textured):
+                h0 = float(phi[i, 0])
+                # the second: the histogram's peak nearest 90 degrees from the first, if near, else 90 degrees on
+                others = phi[i, 1 : height.shape[1]]
+                d90 = np.abs(90.0 - _circ(np.nan_to_num(others, nan=h0), h0))
+                k = int(np.argmin(d90))
+                dirs[i] = [h0, float(others[k]) if d90[k] <= 8.0 else (h0 + 90.0) % 180.0]
+                found[i], r_tile[i], weakest[i] = True, board_r[i], 1.0
+        if view_stitched:
+            # a UD's element whose strongest edges are a stitching comb and whose lattice shows nothing clean:
+            # its histogram candidate with its fundamental at the yarn frequency, if any, is the system
+            nc = height.shape[1]
+            at_yarn = (
+                (fr >= BAND[0] * r_view) & (fr <= BAND[1] * r_view) & (height >= 0.1 * height.max(1, keepdims=True))
+            )
+            at_yarn &= np.isfinite(phi[:, :nc])
+            for i in np.flatnonzero(~found & textured & (fr[:, 0] <= STITCH_COMB * r_view) & at_yarn.any(axis=1)):
+                j = int(np.argmax(np.where(at_yarn[i], height[i], -1.0)))
+                dirs[i], found[i], r_tile[i], weakest[i] = [float(phi[i, j])], True, fr[i, j], 1.0
+        pr = np.array([i for i, d in enumerate(dirs) for _ in d], dtype=np.int64)
+        pc = np.array([int(round(a * BINS / 180.0)) % BINS for d in dirs for a in d], np.int64)
+        angles = _refined_angles(s2, c2, energy, pr, pc, 25.0, refine_window_deg)
+        nsys = np.array([len(d) for d in dirs])
+        conf = _confidence(hist, pr, pc, nsys, 25.0)
+        conf = np.where(nsys > 1, conf * np.sqrt(np.clip(weakest * 10.0, 0.0, 1.0)), conf)
+        out = _results(nsys, angles, hist[pr, pc] if len(pr) else np.zeros(0), conf)
+        # where the lattice shows nothing clean, the histogram's reading (without a spacing)
+        missing = np.flatnonzero(~found & textured)
+        if len(missing):
+            base = _analyse(gx[missing], gy[missing], None, max_systems, 0.35, 25.0, min_contrast, refine_window_deg)
+            for i, r in zip(missing, base, strict=True):
+                out[i] = r
+        if max_systems >= 2:  # a checkerboard's angles from its lattice
+            for i in np.flatnonzero(board & textured):
+                r = out[i]
+                # (the histogram's refined angles stand where both are within BOARD_AGREE_DEG of the lattice's:
+                # its bias is several degrees where the board's corners pull it, its precision finer elsewhere)
+                if r.n_systems == 2:
+                    off = _circ(np.asarray(r.angles_deg)[:, None], board_deg[i][None, :]).min(axis=1)
+                    if np.all(off <= BOARD_AGREE_DEG):
+                        continue
+                out[i] = FibreResult(2, tuple(sorted(round(float(a), 4) for a in board_deg[i])), r.confidence, r.peaks)
+        spacing = np.round(1.0 / r_tile, 4).tolist()
+        return [
+            FibreResult(r.n_systems, r.angles_deg, r.confidence, r.peaks, spacing[i]) if found[i] else r
+            for i, r in enumerate(out)
+        ]
+
+    base = read(r_view, False)
+    if r_stitch is None:
+        return _agree(base)
+    # a UD whose binder or stitching threads' comb set the view's frequency: where both readings are one
+    # system, the one at the finer (yarn) frequency
+    fine = read(r_stitch, True)
+    # ... and taken where it reads mostly one system (a UD: a weave whose floats' vote was coarse reads two),
+    # element by element where it reads one system with the finer spacing and the view's reading one (the
+    # binder) or two (the binder and the yarns)
+    read_any = [f.n_systems for f in fine if f.n_systems > 0]
+    if not read_any or np.mean(np.equal(read_any, 1)) < STITCH_UD:
+        return _agree(base)
+    return _agree(
+        [
+            f if f.n_systems == 1 and (b.n_systems == 1 or (b.n_systems == 2 and f.spacing_px is not None)) else b
+            for b, f in zip(base, fine, strict=True)
+        ]
     )
-    chosen, r_tile, weakest = _lattice_select(phi, lines, radii, r_view, max_systems, s, strong, floor, checker)
-    found = np.array([bool(ch) and textured[i] for i, ch in enumerate(chosen)])
-    # one system only where the histogram agrees: its direction must be one of the histogram's main peaks
-    # (a checkerboard of floats without a yarn grid shows one clean diagonal line; its edges do not)
-    main = np.where(height >= 0.5 * height.max(axis=1, keepdims=True), phi[:, : height.shape[1]], np.nan)
-    for i, ch in enumerate(chosen):
-        if found[i] and len(ch) == 1:
-            with np.errstate(invalid="ignore"):
-                found[i] = bool(np.nanmin(_circ(main[i], phi[i, ch[0]]), initial=90.0) <= 6.0)
-    chosen = [ch if found[i] else [] for i, ch in enumerate(chosen)]
-    dirs = [[float(phi[i, j]) for j in ch] for i, ch in enumerate(chosen)]
-    if max_systems >= 2:
-        board, board_r, board_deg = _checkerboard(phi, lines, lines_of, lines_at, radii)
-        for i in np.flatnonzero(board & textured):
-            h0 = float(phi[i, 0])
-            # the second: the histogram's peak nearest 90 degrees from the first, if near, else 90 degrees on
-            others = phi[i, 1 : height.shape[1]]
-            d90 = np.abs(90.0 - _circ(np.nan_to_num(others, nan=h0), h0))
-            k = int(np.argmin(d90))
-            dirs[i] = [h0, float(others[k]) if d90[k] <= 8.0 else (h0 + 90.0) % 180.0]
-            found[i], r_tile[i], weakest[i] = True, board_r[i], 1.0
-    pr = np.array([i for i, d in enumerate(dirs) for _ in d], dtype=np.int64)
-    pc = np.array([int(round(a * BINS / 180.0)) % BINS for d in dirs for a in d], np.int64)
-    angles = _refined_angles(s2, c2, energy, pr, pc, 25.0, refine_window_deg)
-    nsys = np.array([len(d) for d in dirs])
-    conf = _confidence(hist, pr, pc, nsys, 25.0)
-    conf = np.where(nsys > 1, conf * np.sqrt(np.clip(weakest * 10.0, 0.0, 1.0)), conf)
-    out = _results(nsys, angles, hist[pr, pc] if len(pr) else np.zeros(0), conf)
-    # where the lattice shows nothing clean, the histogram's reading (without a spacing)
-    missing = np.flatnonzero(~found & textured)
-    if len(missing):
-        base = _analyse(gx[missing], gy[missing], None, max_systems, 0.35, 25.0, min_contrast, refine_window_deg)
-        for i, r in zip(missing, base, strict=True):
-            out[i] = r
-    if max_systems >= 2:  # a checkerboard's angles from its lattice
-        for i in np.flatnonzero(board & textured):
-            r = out[i]
-            out[i] = FibreResult(2, tuple(sorted(round(float(a), 4) for a in board_deg[i])), r.confidence, r.peaks)
-    spacing = np.round(1.0 / r_tile, 4).tolist()
-    return [
-        FibreResult(r.n_systems, r.angles_deg, r.confidence, r.peaks, spacing[i]) if found[i] else r
-        for i, r in enumerate(out)
-    ]
+
+
+def _agree(results: list[FibreResult]) -> list[FibreResult]:
+    """The histogram's readings (no spacing: the lattice showed nothing clean) held to the view's: where at
+    least ``AGREE[0]`` of the view's lattice readings (of at least ``AGREE[1]`` patches) have one number of
+    systems, a histogram reading with more keeps those of its peaks nearest the lattice readings' directions
+    (the view's histogram of their angles, smoothed over 3 degrees): a UD's binder thread or a twill's diagonal
+    is not a system there."""
+    lat = [r for r in results if r.spacing_px is not None and r.n_systems > 0]
+    if len(lat) < AGREE[1]:
+        return results
+    counts = np.bincount([r.n_systems for r in lat])
+    n = int(np.argmax(counts))
+    if counts[n] < AGREE[0] * len(lat):
+        return results
+    angles = np.concatenate([np.asarray(r.angles_deg, float) for r in lat if r.n_systems == n])
+    bins = np.bincount(np.round(np.mod(angles, 180.0)).astype(int) % 180, minlength=180).astype(float)
+    k = np.arange(-9, 10)
+    kernel = np.exp(-0.5 * (k / 3.0) ** 2)
+    density = np.convolve(np.concatenate([bins[-9:], bins, bins[:9]]), kernel, mode="same")[9:-9]
+    out = []
+    for r in results:
+        if r.spacing_px is None and r.n_systems > n:
+            score = density[np.round(np.mod(r.angles_deg, 180.0)).astype(int) % 180]
+            keep = np.sort(np.argsort(-score, kind="stable")[:n])
+            r = FibreResult(
+                n,
+                tuple(r.angles_deg[j] for j in keep),
+                r.confidence,
+                tuple(r.peaks[j] for j in keep) if len(r.peaks) == r.n_systems else r.peaks,
+            )
+        out.append(r)
+    return out

@@ -177,3 +177,32 @@ def test_unidirectional_with_binder_threads_at_45_degrees_at_12_px_a_yarn():
     assert right >= 0.6 and err.mean() < 1.0
     spacing = [e.spacing_mm for e in good if e.spacing_mm is not None and e.n_systems == 1]
     assert np.median(spacing) == pytest.approx(10.0 / 5.3, rel=0.1)
+
+
+@pytest.mark.parametrize("px_per_yarn", [5.0, 7.0, 9.0])
+def test_unidirectional_whose_binder_threads_set_the_strongest_lattice(px_per_yarn):
+    # binder threads across the yarns, about 3 yarns apart, bright and sharp: their comb carries the strongest
+    # edges and the strongest lines of the spectrum, and its fundamental is a third of the yarn frequency (the
+    # second round read the binder as the fibre direction here, 90 degrees out); the yarns' clean lines say
+    # where the yarn frequency is
+    spec = TextileSpec(
+        "ud",
+        yarns_per_cm=7.4,
+        angle_deg=58.0,
+        fill=0.86,
+        profile="crowned",
+        boundary="sharp",
+        stitch="binder",
+        stitch_mm=4.1,
+        stitch_angle_deg=90.0,
+        sheen=0.17,
+        seed=6,
+    )
+    scene, frame, box = _frame(spec, px_per_yarn, blur_px=0.88)
+    _, good, truth = _read(scene, frame, box)
+    assert len(good) >= 12
+    np.testing.assert_allclose(truth[0], [58.0], atol=1e-6)
+    right, err = _errors(good, truth, 1)
+    assert right >= 0.9 and np.median(err) < 1.0 and np.mean(err < 3.0) >= 0.9
+    spacing = [e.spacing_mm for e in good if e.spacing_mm is not None and e.n_systems == 1]
+    assert np.median(spacing) == pytest.approx(10.0 / 7.4, rel=0.1)
