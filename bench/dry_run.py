@@ -2,15 +2,18 @@
 
 Runs ``cell run recipes/spandrel_panel.yaml --sim --seed S`` for each seed (in-process, as the command
 line does, keeping the decision frames) and prints one JSON object with each run's figures and the
-worst over all.
+worst over all. With ``--recording``: each seed without and with the run's Rerun recording, in one run, and
+the recording's cost against the dry run's wall time (the target: at most 10 %).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from cell.run import run_recipe
@@ -62,9 +65,51 @@ def main(seeds: list[int], recipe: str) -> dict:
     }
 
 
+def recording_overhead(seeds: list[int], recipe: str) -> dict:
+    """The cost of the run's Rerun recording (``run.rrd``): each seed run without it and with it, in turn, timed
+    whole (the recorder's last writes at the end included); the issue's target is 10 % of the dry run's time."""
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            row: dict = {"seed": seed}
+            for key, rrd in (("without_s", False), ("with_s", True)):
+                t0, c0 = time.perf_counter(), time.process_time()
+                s = run_recipe(recipe, sim=True, seed=seed, runs_root=Path(tmp) / key, rrd=rrd).summary
+                row[key] = round(time.perf_counter() - t0, 2)
+                row[key.replace("_s", "_cpu_s")] = round(time.process_time() - c0, 2)  # every thread's: less noisy
+                row["state" if rrd else "state_without"] = s["state"]
+                if rrd:
+                    row["rrd_mb"] = round((Path(s["run_dir"]) / "run.rrd").stat().st_size / 1e6, 1)
+            row["overhead"] = round(row["with_s"] / row["without_s"] - 1.0, 4)
+            runs.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    without = sum(r["without_s"] for r in runs)
+    # a command line's recording also imports Rerun once (here only the first run does): that, alone
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import rerun"], check=True)
+    imported = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    return {
+        "benchmark": "dry_run_recording",
+        "recipe": recipe,
+        "target_overhead": 0.10,
+        "all_done": all(r["state"] == r["state_without"] == "Done" for r in runs),  # else the times compare less
+        "overhead": round(sum(r["with_s"] for r in runs) / without - 1.0, 4),
+        "overhead_cpu": round(sum(r["with_cpu_s"] for r in runs) / sum(r["without_cpu_s"] for r in runs) - 1.0, 4),
+        "rerun_import_s": round(imported - (time.perf_counter() - t0), 2),
+        "runs": runs,
+    }
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--recipe", default=str(ROOT / "recipes" / "spandrel_panel.yaml"))
+    ap.add_argument(
+        "--recording",
+        action="store_true",
+        help="instead: each seed without and with the Rerun recording (run.rrd), and what the recording costs",
+    )
     args = ap.parse_args()
-    print(json.dumps(main(args.seeds, args.recipe)))
+    print(json.dumps(recording_overhead(args.seeds, args.recipe) if args.recording else main(args.seeds, args.recipe)))

@@ -127,6 +127,19 @@ def _execute(
     return RunResult(final, summary, stops.first)
 
 
+def _recorder(
+    store: RunStore, loaded: LoadedRecipe, devices: Devices, rrd: bool, view: str | None, tool: str | None
+) -> None:
+    """The run's recording (``run.rrd``, :mod:`cell.recording`), when asked for; in a dry run with the robot's
+    pose at every event (the simulated robot answers at once)."""
+    if not rrd and view is None:
+        return
+    from cell.recording import attach
+
+    pose = devices.robot.tcp_pose if devices.world is not None and devices.air is None else None
+    attach(store, loaded, True, view, pose, tool)
+
+
 def _checkpointer(
     writer: CheckpointWriter, progress: Progress, world: SimWorld | None, carried: Callable[[], dict]
 ) -> Callable[..., None]:
@@ -205,7 +218,10 @@ def _showing_warnings(event: Callable[..., None]) -> Callable[..., None]:
 def _context(loaded: LoadedRecipe, devices: Devices, store: RunStore, progress: Progress) -> RunContext:
     def save_map(dmap, name: str) -> None:
         npy, png = dmap.save(store.path / "maps" / name)
-        store.event("map_saved", npy=npy, png=png)
+        grid = dmap.grid  # where the map lies (for the recording's map over the bed)
+        store.event(
+            "map_saved", npy=npy, png=png, T_base_bed=dmap.T_base_bed, cell_mm=grid.cell_mm, origin_mm=grid.origin_mm
+        )
 
     return RunContext(
         robot=devices.robot,
@@ -248,6 +264,8 @@ def run_recipe(
     record: str | Path | None = None,
     extruder: str | None = None,
     time_scale: float = 0.0,
+    rrd: bool = False,
+    view: str | None = None,
 ) -> RunResult:
     """Run a recipe from the start.
 
@@ -256,7 +274,8 @@ def run_recipe(
     production run on the real cell (``camera``: ``realsense[:SERIAL]`` or a recording; default the
     profile's). ``record`` also writes every captured frame to a ``.db3`` recording. ``time_scale``: in a
     dry run, the wall seconds each simulated second of motion takes (0, the default: as fast as it computes;
-    1: real time, to watch it).
+    1: real time, to watch it). ``rrd``: also record the run in Rerun (``run.rrd``); ``view``: stream it to a
+    viewer too (``"spawn"``, or a viewer's URL), :mod:`cell.recording`.
     """
     with stop_signals() as stops:
         loaded = load_checked(recipe_path)  # the whole plan checked before anything moves
@@ -277,6 +296,7 @@ def run_recipe(
         start_devices(devices, loaded, progress)  # before the run folder: a cell that cannot start leaves none
         try:
             store = RunStore.create(Path(runs_root), loaded.recipe.name, frames=frames)
+            _recorder(store, loaded, devices, rrd, view, progress.active_tool)
             write_json_atomic(
                 store.path / "run.json",
                 {
@@ -303,6 +323,8 @@ def resume_run(
     live: Callable[[str, bool], None] | None = None,
     robot_url: str | None = None,
     speed_scale: float | None = None,
+    rrd: bool = False,
+    view: str | None = None,
 ) -> RunResult:
     """Continue a run that stopped in Fault, from its checkpoint (in the sim: in its saved world).
 
@@ -317,7 +339,7 @@ def resume_run(
     with stop_signals() as stops:
         lock = RunLock(run_dir)  # before reading the checkpoint: the one this process resumes from is its own
         try:
-            return _resume(run_dir, lock, stops, live, robot_url, speed_scale)
+            return _resume(run_dir, lock, stops, live, robot_url, speed_scale, rrd, view)
         except BaseException:
             lock.release()
             raise
@@ -330,6 +352,8 @@ def _resume(
     live: Callable[[str, bool], None] | None,
     robot_url: str | None,
     speed_scale: float | None,
+    rrd: bool = False,
+    view: str | None = None,
 ) -> RunResult:
     info = read_run_file(run_dir, "run.json")
     check_run_info(run_dir, info)
@@ -384,6 +408,7 @@ def _resume(
     start_devices(devices, loaded, progress)
     try:
         store = RunStore(run_dir, frames=info.get("frames", "decisions"), lock=lock)
+        _recorder(store, loaded, devices, rrd, view, progress.active_tool)
         store.event("resume", from_state=ckpt["state"], placed=len(progress.placements), robot=str(url))
         if lost_inspection is not None:
             _showing_warnings(store.event)("print_not_inspected", warning=lost_inspection)

@@ -136,7 +136,9 @@ class RunStore:
     """Writes one run's folder, which it owns (:class:`RunLock`) until :meth:`close`. ``clock`` gives the
     cell's time (simulated in a dry run)."""
 
-    def __init__(self, path: Path, frames: str = "decisions", lock: RunLock | None = None) -> None:
+    def __init__(self, path: Path, frames: str = "decisions", lock: RunLock | None = None, recorder=None) -> None:
+        """``recorder``: a :class:`cell.recording.Recorder` that gets every event, frame and overlay (``run.rrd``);
+        it is closed with the store."""
         if frames not in FRAME_POLICIES:
             raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {frames!r}")
         self.path = Path(path)
@@ -152,6 +154,7 @@ class RunStore:
         # on (zlib and PNG encoding release the GIL); close() waits for them
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-writer")
         self._pending: list[Future] = []
+        self.recorder = recorder
 
     @classmethod
     def create(cls, root: Path, recipe_name: str, **kw) -> RunStore:
@@ -177,6 +180,8 @@ class RunStore:
         rec.update(data)
         self._events.write(json_text(rec) + "\n")
         self._events.flush()
+        if self.recorder is not None:
+            self.recorder.event(rec)
 
     def transition(self, t: dict) -> None:
         self.state = t["state"]
@@ -184,7 +189,10 @@ class RunStore:
 
     def save_frame(self, name: str, frame: Frame, decision: bool = True) -> str:
         """Write a captured frame under ``frames/`` as the policy says; returns its path in the run or ''."""
-        if self.frames == "none" or (self.frames == "decisions" and not decision):
+        kept = not (self.frames == "none" or (self.frames == "decisions" and not decision))
+        if self.recorder is not None:  # its pose always, its images when the run keeps it
+            self.recorder.frame(name, frame, kept, float(self.clock()))
+        if not kept:
             return ""
         rel = Path("frames") / f"{name}.npz"
         self._submit(frame.save, self.path / rel)
@@ -193,6 +201,8 @@ class RunStore:
     def save_image(self, name: str, rgb: np.ndarray) -> str:
         rel = Path("overlays") / f"{name}.png"
         self._submit(save_png, self.path / rel, rgb)
+        if self.recorder is not None:
+            self.recorder.image(name, rgb, float(self.clock()))
         return str(rel)
 
     def save_text(self, name: str, text: str) -> str:
@@ -249,4 +259,9 @@ class RunStore:
         finally:
             self._writer.shutdown(wait=True)
             self._events.close()
-            self.lock.release()
+            try:
+                if self.recorder is not None:
+                    self.recorder, recorder = None, self.recorder
+                    recorder.close()
+            finally:
+                self.lock.release()

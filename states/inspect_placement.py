@@ -135,6 +135,8 @@ def run(ctx: RunContext) -> Trigger:
             yaw_err_deg=placement.error_deg,
             z_err_mm=placement.error_z_mm,
             tilt_deg=placement.tilt_deg,
+            measured=placement.measured,
+            measured_top_z=placement.measured_top_z,
         )
     problems = judge(ctx, placement, m, float(z), yaw, local)
     if problems:

@@ -503,6 +503,7 @@ def _print_line(ctx: RunContext, job: PrintJob, li: int, line: np.ndarray, yaw: 
     above = line[0] + [0.0, 0.0, task.travel_height_mm]
     ctx.travel(_tcp(job.T_base_bed, above, yaw))
     ctx.approach(_tcp(job.T_base_bed, line[0], yaw))
+    first_move, first_cross, first_check = job.moves, len(job.crossings), len(job.alignments)
     for k in range(len(line) - 1):
         a, b = line[k], line[k + 1]
         seg = b - a
@@ -513,8 +514,33 @@ def _print_line(ctx: RunContext, job: PrintJob, li: int, line: np.ndarray, yaw: 
             _print_move(ctx, job, a + seg * (m / n), a + seg * ((m + 1) / n), seg, yaw, li)
     ctx.extruder.wait_idle()
     ctx.travel(_tcp(job.T_base_bed, line[-1] + [0.0, 0.0, task.travel_height_mm], yaw))
-    ctx.event("line_printed", line=li, moves=job.moves, extruded_mm=round(job.extruded_mm, 1))
+    ctx.event(
+        "line_printed",
+        line=li,
+        moves=job.moves,
+        extruded_mm=round(job.extruded_mm, 1),
+        **_line_record(job, li, first_move, first_cross, first_check),
+    )
     return yaw
+
+
+def _line_record(job: PrintJob, li: int, first_move: int, first_cross: int, first_check: int) -> dict:
+    """What a line laid, for the event log's reader (the recording): its beads in the base frame, its crossings
+    (planned and seen, base frame) and the alignment checks made while it was printed."""
+
+    def base(xy, z=0.0):
+        return [round(float(v), 2) for v in (job.T_base_bed @ np.array([xy[0], xy[1], z, 1.0]))[:3]]
+
+    beads = [
+        [base(p[:2], p[2]), base(q[:2], q[2])] for p, q, line, move in job.printed if line == li and move > first_move
+    ]
+    z = float(job.polylines[li][0][2])
+    crossings = [
+        {"planned": base(c.planned, z), "observed": None if c.observed is None else base(c.observed, z)}
+        for c in job.crossings[first_cross:]
+    ]
+    checks = [{k: r[k] for k in ("move", "dx_mm", "dy_mm", "rotation_deg")} for r in job.alignments[first_check:]]
+    return {"extruded": beads, "crossings": crossings, "checks": checks}
 
 
 def run(ctx: RunContext) -> Trigger:

@@ -3,9 +3,9 @@
 Thin by design: every command parses its arguments, calls the layers below and prints. Each module adds
 its own subcommands (``register``): :mod:`cell.cli.sim` (sim-frame, detect), :mod:`cell.cli.runs` (run,
 resume), :mod:`cell.cli.robot`, :mod:`cell.cli.camera`, :mod:`cell.cli.recipes` (validate, schema,
-machine) and :mod:`cell.cli.inspect`; :mod:`cell.cli._common` holds what they share. Exit status:
-0 success, 2 bad input (one ``Type: message`` line on stderr, nothing on stdout), 1 a run that ended
-in a fault, 128 + the signal when a stop signal ended it.
+machine), :mod:`cell.cli.inspect` and :mod:`cell.cli.view` (view, report); :mod:`cell.cli._common` holds what
+they share. Exit status: 0 success, 2 bad input (one ``Type: message`` line on stderr, nothing on stdout), 1 a run
+that ended in a fault, 128 + the signal when a stop signal ended it.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from cell.cli import calibrate, camera, inspect, recipes, robot, runs, sim
+from cell.cli import calibrate, camera, inspect, recipes, robot, runs, sim, view
 from cell.cli._common import Parser, UsageError
 from vision.errors import CellError
 
@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     recipes.register(sub)
     inspect.register(sub)
     calibrate.register(sub)
+    view.register(sub)
     recipes.register_machine(sub)
     return p
 

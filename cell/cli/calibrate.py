@@ -87,6 +87,9 @@ def register(sub) -> None:
         "check with --check",
     )
     c.add_argument("--json", action="store_true", help="print the summary as one line of JSON")
+    c.add_argument(
+        "--no-rrd", action="store_true", help="do not record the calibration in Rerun (run.rrd in its folder)"
+    )
     c.add_argument("--yes", action="store_true", help="move a real robot without asking for confirmation")
     c.add_argument("--speed-scale", type=speed_scale, help="scale every speed by this factor in (0, 1]")
     c.add_argument("--check", action="store_true", help="three views against the existing file: has it moved?")
@@ -166,6 +169,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         job.close()
         raise
     outcome = job.run(live=None if args.json else progress_line())
+    if not args.no_rrd and outcome.summary.get("run_dir"):
+        from cell.recording import record_folder
+
+        record_folder(outcome.summary["run_dir"])  # from the folder it wrote: its events, views and overlays
     if args.json:
         print_json(outcome.summary)
     elif job.check:

@@ -45,6 +45,12 @@ def register(sub) -> None:
     )
     fi.add_argument("-o", "--output", required=True, help="folder for the CSV, JSON, VTK, Abaqus and overlays")
     fi.add_argument("--json", action="store_true", help="print the elements as JSON")
+    fi.add_argument(
+        "--rrd",
+        action="store_true",
+        help="also record it in Rerun (OUTDIR/run.rrd: the frames, the mesh and the fibre directions); off by "
+        "default, as Rerun's import takes longer than the inspection itself",
+    )
     fi.set_defaults(func=_cmd_inspect_fibre)
     ti = isub.add_parser("tape", help="tape geometry from a laser profile recording (.npz)")
     ti.add_argument("profiles", help="recording: t (N,) s and points (N, P, 3) mm in the base frame")
@@ -83,14 +89,21 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
             )
     frames = [Frame.load(f) for f in args.frames]
     require_depth(frames, args.frames)
-    t0 = time.perf_counter()
-    result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg, method=args.method)
-    seconds = time.perf_counter() - t0
     out = Path(args.output)
+    recorder = _recorder(out, args.rrd, frames, args.frames)
+    t0 = time.perf_counter()
     try:
-        export(result, frames, out)
-    except OSError as exc:
-        raise UsageError(f"-o {out}: {exc}") from None
+        result = inspect_frames(frames, args.element_mm, space, args.good_deg, args.acceptable_deg, method=args.method)
+        seconds = time.perf_counter() - t0
+        try:
+            export(result, frames, out)
+        except OSError as exc:
+            raise UsageError(f"-o {out}: {exc}") from None
+        if recorder is not None:
+            recorder.fibre(out / "surface.vtk")
+    finally:
+        if recorder is not None:
+            recorder.close()
     if args.json:
         doc = result.to_json()
         try:  # plain finite data, as print_json writes it, without importing what print_json needs (0.5 s)
@@ -108,6 +121,23 @@ def _cmd_inspect_fibre(args: argparse.Namespace) -> int:
             f"{'/'.join(str(int(n)) for n in systems[:4])}; written to {out}"
         )
     return 0
+
+
+def _recorder(out: Path, enabled: bool, frames: list, names: list[str]):
+    """The inspection's recording (``OUTDIR/run.rrd``, :mod:`cell.recording`), the frames logged first."""
+    if not enabled:
+        return None
+    from cell.recording import open_recorder
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"-o {out}: {exc}") from None
+    recorder = open_recorder(out)
+    if recorder is not None:
+        for name, frame in zip(names, frames, strict=True):
+            recorder.frame(Path(name).stem, frame, True, 0.0)
+    return recorder
 
 
 def _planned_path(name: str) -> np.ndarray:

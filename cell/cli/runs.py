@@ -65,13 +65,27 @@ def register(sub) -> None:
         help="with --sim: wall seconds each simulated second of motion takes (default 0, as fast as it "
         "computes; 1 is real time)",
     )
+    _view_args(r)
     r.set_defaults(func=_cmd_run)
 
     rs = sub.add_parser("resume", help="continue a run that stopped in Fault from its checkpoint")
     rs.add_argument("run_dir", help="the run folder")
     rs.add_argument("--json", action="store_true", help="print the summary as JSON")
     _real_robot_args(rs)
+    _view_args(rs)
     rs.set_defaults(func=_cmd_resume)
+
+
+def _view_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-rrd", action="store_true", help="do not record the run in Rerun (run.rrd in its folder)")
+    p.add_argument(
+        "--view",
+        nargs="?",
+        const="spawn",
+        metavar="URL",
+        help="watch the run live in Rerun: a viewer started here, or the one at URL (rerun+http://HOST:9876/proxy "
+        "or HOST[:PORT]) on another machine",
+    )
 
 
 def _real_robot_args(p: argparse.ArgumentParser) -> None:
@@ -112,6 +126,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         record=args.record,
         extruder=args.extruder,
         time_scale=args.time_scale,
+        rrd=not args.no_rrd,
+        view=_view(args),
     )
     return _report(result, args.json)
 
@@ -125,9 +141,27 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     if url.kind != "sim":
         confirm(f"This will move the real robot at {url} to resume {args.run_dir}.", args.yes)
     result = resume_run(
-        args.run_dir, live=None if args.json else live_line(), robot_url=args.robot, speed_scale=args.speed_scale
+        args.run_dir,
+        live=None if args.json else live_line(),
+        robot_url=args.robot,
+        speed_scale=args.speed_scale,
+        rrd=not args.no_rrd,
+        view=_view(args),
     )
     return _report(result, args.json)
+
+
+def _view(args: argparse.Namespace) -> str | None:
+    """``--view``'s viewer (``spawn``, or a URL checked now: a bad one is bad input before anything moves)."""
+    if args.view is None or args.view == "spawn":
+        return args.view
+    from cell.recording import ViewError, viewer_url
+
+    try:
+        viewer_url(args.view)
+    except ViewError as exc:
+        raise UsageError(str(exc)) from None
+    return args.view
 
 
 def _report(result, as_json: bool) -> int:
