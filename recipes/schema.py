@@ -579,6 +579,12 @@ class TapeInspectTask(_Strict):
     width_tolerance_mm: PositiveFloat = Field(0.5, description="A window whose width is further off is flagged")
     max_curvature_per_mm: PositiveFloat = Field(0.002, description="Edge curvature above this is an in-plane buckle")
     buckle_mm: PositiveFloat = Field(0.05, description="Tape standing this far off its thickness is a buckle, mm")
+    max_gap_mm: float = Field(
+        0.76, ge=0, description="A gap to a neighbouring course wider than this is a course_gap defect, mm"
+    )
+    max_overlap_mm: float = Field(
+        0.0, ge=0, description="An overlap with a neighbouring course wider than this is a course_overlap defect, mm"
+    )
     sim: SimTapeSpec = Field(default_factory=SimTapeSpec, description="The simulated cell only: the laid tape")
 
 

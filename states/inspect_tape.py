@@ -5,7 +5,8 @@ standoff and speed, while the profiler buffers profiles and the pose stream samp
 afterwards every profile is placed in the base frame with the TCP pose interpolated to its timestamp
 (slerp for the rotation), the recording is kept in the run (``tape/task<i>.npz``), and each window of
 ``window_s`` is analysed (:func:`vision.tape.analyse_recording`): width, thickness, lateral offset against
-the plan, edge curvature, and gaps and buckles where they are.
+the plan, edge curvature, the gaps (or overlaps) to the neighbouring courses laid before it, and gaps,
+buckles and course gaps and overlaps past the task's ``max_gap_mm`` / ``max_overlap_mm`` where they are.
 """
 
 from __future__ import annotations
@@ -64,7 +65,9 @@ def run(ctx: RunContext) -> Trigger:
         p = ctx.artifact_path(f"tape/task{i}.npz")
         rec.save(p)
         files["profiles"] = f"tape/task{i}.npz"
-    analysis = analyse_recording(rec, path, task.window_s, task.max_curvature_per_mm, task.buckle_mm)
+    analysis = analyse_recording(
+        rec, path, task.window_s, task.max_curvature_per_mm, task.buckle_mm, task.max_gap_mm, task.max_overlap_mm
+    )
     results = analysis.to_json()["windows"]
     report = _report(i, task, rec, results)
     report["files"] = files
@@ -93,8 +96,12 @@ def _report(i: int, task: TapeInspectTask, rec, results: list[dict]) -> dict:
         "width_mm": mean("width_mm"),
         "thickness_mm": mean("thickness_mm"),
         "lateral_offset_mm": mean("lateral_offset_mm"),
+        "gap_left_mm": mean("gap_left_mm"),
+        "gap_right_mm": mean("gap_right_mm"),
         "max_curvature_per_mm": max((w["max_curvature_per_mm"] or 0.0 for w in results), default=None),
         "defects": defects,
         "width_out_of_tolerance_at_s": off_width,
         "segmentation_failed": sum(1 for d in defects if d["kind"] == "segmentation_failed"),
+        "course_gaps": sum(1 for d in defects if d["kind"] == "course_gap"),
+        "course_overlaps": sum(1 for d in defects if d["kind"] == "course_overlap"),
     }

@@ -61,6 +61,19 @@ def register(sub) -> None:
         default=2.0,
         help="analysis window, seconds (the paper: 2)",
     )
+    limit = number(0, 1000)
+    ti.add_argument(
+        "--max-gap-mm",
+        type=limit,
+        default=0.76,
+        help="a gap to a neighbouring course wider than this is a course_gap defect, mm (default 0.76)",
+    )
+    ti.add_argument(
+        "--max-overlap-mm",
+        type=limit,
+        default=0.0,
+        help="an overlap with a neighbouring course wider than this is a course_overlap defect, mm (default 0)",
+    )
     ti.add_argument("--json", action="store_true", help="print the windows as JSON")
     ti.set_defaults(func=_cmd_inspect_tape)
 
@@ -162,7 +175,9 @@ def _cmd_inspect_tape(args: argparse.Namespace) -> int:
         raise UsageError(f"--window-s {args.window_s}: give a positive number of seconds")
     rec = ProfileRecording.load(args.profiles)
     path = _planned_path(args.path) if args.path else None
-    doc = analyse_recording(rec, path, args.window_s).to_json()
+    doc = analyse_recording(
+        rec, path, args.window_s, max_gap_mm=args.max_gap_mm, max_overlap_mm=args.max_overlap_mm
+    ).to_json()
     if args.json:
         print_json(doc)
         return 0
@@ -171,8 +186,9 @@ def _cmd_inspect_tape(args: argparse.Namespace) -> int:
         width = "-" if w["width_mm"] is None else f"{w['width_mm']:.3f}"
         thick = "-" if w["thickness_mm"] is None else f"{w['thickness_mm']:.4f}"
         lateral = "-" if w["lateral_offset_mm"] is None else f"{w['lateral_offset_mm']:+.3f}"
+        gaps = "/".join("-" if w[k] is None else f"{w[k]:+.3f}" for k in ("gap_left_mm", "gap_right_mm"))
         print(
             f"{w['t0']:7.2f}-{w['t1']:7.2f} s  width {width} mm  thickness {thick} mm  "
-            f"lateral {lateral} mm  defects: {defects}"
+            f"lateral {lateral} mm  gaps left/right {gaps} mm  defects: {defects}"
         )
     return 0

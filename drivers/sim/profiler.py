@@ -138,7 +138,9 @@ class SimProfiler(Lifecycle):
     """A simulated laser line profiler on the sim robot, scanning a simulated tape (module docstring).
 
     ``tape`` is anything with a vectorised ``height(x, y) -> z`` (:class:`Surface`: a
-    :class:`~drivers.world.tape.SimTape`, or several tapes' highest surface). ``T_tcp_sensor`` is the sensor's
+    :class:`~drivers.world.tape.SimTape`, or a :class:`~drivers.world.tape.TapeLayup` of several, laid one
+    over another; a surface with ``lay_for(x, y)`` is told where each scan starts, so a layup lays the
+    courses up to the one scanned). ``T_tcp_sensor`` is the sensor's
     TRUE mounting on the robot's TCP (the controller has its own, nominal, copy). ``range_mm``: the measuring
     range along the sensor's z; ``dropout``: the fraction of points lost at random (NaN). The vibration is
     ``vibration_um`` RMS times ``vibration_axes`` along the sensor's x, y and z, over ``vibration_band_hz``;
@@ -198,6 +200,10 @@ class SimProfiler(Lifecycle):
         if self._follow.running:
             return
         self._t, self._xz = [], []
+        lay_for = getattr(self.tape, "lay_for", None)
+        if lay_for is not None:  # several courses: those up to the one scanned are laid (it just was)
+            T = self.robot.world.T_base_tcp() @ self.T_tcp_sensor
+            lay_for(float(T[0, 3]), float(T[1, 3]))
         self._follow.start()
         self.log.append(f"start t={self.robot.world.clock_s:.3f}")
 

@@ -31,7 +31,8 @@ def preform_run(tmp_path_factory):
 def test_a_tape_scan_measures_width_thickness_and_offset_and_finds_the_defects(tape_run):
     s = tape_run.summary
     assert s["state"] == "Done", s["faults"]
-    (report,) = s["inspections"]
+    report = s["inspections"][0]  # course_1 (course_2 beside it and course_3 over both: the next test)
+    assert len(s["inspections"]) == 3
     assert report["inspect"] == "tape" and report["window_count"] == 6
     assert report["width_mm"] == pytest.approx(25.4, abs=0.03)
     assert report["thickness_mm"] == pytest.approx(0.18, abs=0.01)
@@ -44,6 +45,27 @@ def test_a_tape_scan_measures_width_thickness_and_offset_and_finds_the_defects(t
     rec = ProfileRecording.load(Path(s["run_dir"]) / report["files"]["profiles"])
     assert rec.points.shape[1:] == (1280, 3) and np.all(np.diff(rec.t) > 0)
     assert rec.T_base_sensor is not None and rec.xz is not None
+
+
+def test_the_course_beside_reports_its_overlap_and_the_gap_past_the_limit_where_it_is(tape_run):
+    """course_2 is laid 0.3 mm over course_1 (to its right, looking along the scan), except where an in-plane
+    buckle takes it about 0.9 mm clear (400-460 mm along it, x 700-760 mm); the ply over both at 90 degrees is
+    measured against what is under it, with no course beside it."""
+    _, beside, over = tape_run.summary["inspections"]
+    overlaps = [d for w in beside["windows"] for d in w["defects"] if d["kind"] == "course_overlap"]
+    gaps = [d for w in beside["windows"] for d in w["defects"] if d["kind"] == "course_gap"]
+    assert beside["course_overlaps"] == len(overlaps) >= 5 and beside["course_gaps"] == len(gaps) == 1
+    # 0.3 mm, give or take course_1's edge waviness (0.05 mm) and more where course_1's own buckle bends its way
+    sizes = [d["size_mm"] for d in overlaps]
+    assert all(d["side"] == "right" for d in overlaps) and 0.25 <= min(sizes) and max(sizes) <= 0.45
+    assert float(np.median(sizes)) == pytest.approx(0.3, abs=0.03)
+    assert gaps[0]["side"] == "right" and 0.76 < gaps[0]["size_mm"] < 1.2 and 700 <= gaps[0]["x"] <= 760
+    assert all(w["gap_left_mm"] is None for w in beside["windows"])  # nothing laid on its left
+    assert beside["width_mm"] == pytest.approx(25.4, abs=0.03) and beside["thickness_mm"] == pytest.approx(
+        0.18, abs=0.01
+    )
+    assert over["window_count"] == 2 and over["course_gaps"] == over["course_overlaps"] == 0
+    assert over["width_mm"] == pytest.approx(25.4, abs=0.03) and over["thickness_mm"] == pytest.approx(0.18, abs=0.01)
 
 
 def test_cell_inspect_tape_reads_the_runs_recording_offline(tape_run, tmp_path, capsys):

@@ -40,6 +40,7 @@ class ScanCell:
 
 def build_scan_cell(
     tape: SimTape,
+    surface=None,
     T_tcp_sensor: np.ndarray = DEFAULT_T_TCP_SENSOR,
     seed: int = 0,
     rate_hz: float = 100.0,
@@ -55,7 +56,8 @@ def build_scan_cell(
 ) -> ScanCell:
     """A world with the tool surface (the table at ``tape.tool_z``), a robot carrying an ``afp_head`` tool
     whose TCP is the roller (250 mm from the flange unless ``T_flange_tcp``), and the profiler mounted on it
-    at ``T_tcp_sensor``; the robot stands at ``home`` (``[x, y, z, roll, pitch, yaw]``)."""
+    at ``T_tcp_sensor``; the robot stands at ``home`` (``[x, y, z, roll, pitch, yaw]``). The profiler sees
+    ``surface`` (a :class:`~drivers.world.tape.TapeLayup` the tape is one of), or the tape alone."""
     T_flange_tcp = pose_from_xyzrpy([0.0, 0.0, 250.0, 0.0, 0.0, 0.0]) if T_flange_tcp is None else T_flange_tcp
     tool = SimTool("afp_head", np.asarray(T_flange_tcp, float), [], None, None)
     world = SimWorld(
@@ -69,7 +71,7 @@ def build_scan_cell(
     robot.connect()
     profiler = SimProfiler(
         robot,
-        tape,
+        tape if surface is None else surface,
         T_tcp_sensor,
         rate_hz=rate_hz,
         points_per_profile=points_per_profile,
@@ -92,7 +94,7 @@ def scan_poses(
     (default: all of it), ``standoff_mm`` above the true tool surface
     (:func:`vision.trajectory.scan_poses`); on a curved tool the path is cut into pieces of at most
     ``step_mm`` (default 10 mm) so the standoff follows the surface."""
-    curved = any(k != 0.0 for k in tape.tool_curvature_per_mm)
+    curved = any(k != 0.0 for k in tape.tool_curvature_per_mm) or getattr(tape, "mould", None) is not None
     step = step_mm if step_mm is not None else (10.0 if curved else None)
     return trajectory_scan_poses(tape.path, standoff_mm, surface_z=tape.surface_z, step_mm=step, s_range=s_range)
 

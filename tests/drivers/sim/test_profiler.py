@@ -6,7 +6,7 @@ from makers.scan_rig import DEFAULT_T_TCP_SENSOR, build_scan_cell, scan_poses
 
 from drivers.errors import ConnectionLost, DriverError
 from drivers.sim.profiler import motion_pose
-from drivers.world.tape import SimTape, TapeDefect
+from drivers.world.tape import Mould, SimTape, TapeDefect, TapeLayup, random_layup
 from vision.poses import invert, pose_difference, pose_from_xyzrpy
 from vision.profiles import windows
 from vision.tape import analyse_window
@@ -258,3 +258,59 @@ def test_a_bent_path_is_followed_and_measured_on_both_legs():
         w = analyse_window(rec.t[sl], rec.points[sl], path=tape.path)
         assert w.width_mm == pytest.approx(25.4, abs=0.03)
         assert w.lateral_offset_mm == pytest.approx(-0.2, abs=0.05)
+
+
+def test_a_course_on_a_tilted_dome_is_laid_along_its_surface_and_measured_so():
+    mould = Mould("dome", (400.0, 0.0, 10.0), 150.0, slope=(0.0, 0.15))
+    tape = SimTape(np.array([[340.0, 0.0], [460.0, 0.0]]), offset_mm=0.4, tool_z=10.0, mould=mould)
+    # the lateral coordinate is the length along the surface: the edges lie further apart in x-y than 25.4
+    left, right = tape.edges(np.array(60.0))
+    assert np.hypot(*(left - right)[:2]) < 25.4 - 0.1
+    _, u = tape.along(left[0:1], left[1:2])
+    assert u[0] == pytest.approx(tape.left_u(np.array(60.0)), abs=1e-4)
+    # the tape lies along the surface's normal: 0.18 mm over it at the centre, measured along the normal
+    c = tape.centreline(np.array(60.0))
+    z, gx, gy = mould.z_and_gradient(c[0], c[1])
+    assert tape.height(c[0:1], c[1:2])[0] - z == pytest.approx(0.18 * np.sqrt(1 + gx**2 + gy**2), abs=1e-3)
+    rec = build_scan_cell(tape, seed=3).scan()
+    sl = windows(rec.t)[0]
+    w = analyse_window(rec.t[sl], rec.points[sl], path=tape.path)
+    sp, _ = tape.along(rec.T_base_sensor[sl, 0, 3], rec.T_base_sensor[sl, 1, 3])
+    assert w.defects == []
+    assert w.width_mm == pytest.approx(float(np.mean(tape.width_at(sp))), abs=0.03)
+    assert w.thickness_mm == pytest.approx(0.18, abs=0.01)
+    assert w.lateral_offset_mm == pytest.approx(float(np.mean(tape.centre_offset_xy_at(sp))), abs=0.05)
+    back = SimTape.from_json(tape.to_json())
+    assert back.mould == mould and np.array_equal(back.height(c[0:1], c[1:2]), tape.height(c[0:1], c[1:2]))
+    with pytest.raises(ValueError, match="kind"):
+        Mould("cone", radius_mm=100.0)
+    with pytest.raises(ValueError, match="radius"):
+        Mould("cylinder")
+
+
+def test_courses_laid_over_each_other_stack_and_are_laid_as_they_are_scanned():
+    path = np.array([[0.0, 0.0], [100.0, 0.0]])
+    first = SimTape(path, offset_mm=0.0)
+    second = SimTape(path + np.array([0.0, 25.0]), offset_mm=0.0)  # 0.4 mm over the first
+    layup = TapeLayup([first, second])
+    x, y = np.full(3, 50.0), np.array([0.0, 12.5, 25.0])
+    assert layup.height(x, y) == pytest.approx([0.18, 0.36, 0.18])  # thicknesses add in the overlap
+    assert layup.lay_for(-10.0, 1.0) == 1  # a scan starting at the first course's start: only it is laid
+    assert layup.height(x, y) == pytest.approx([0.18, 0.18, 0.0])
+    assert layup.lay_for(-10.0, 24.0) == 2
+    # scanning the second course: its neighbour is seen under it, 0.4 mm of overlap on its right
+    cell = build_scan_cell(second, surface=layup, seed=4)
+    rec = cell.scan()
+    assert layup.laid == 2
+    w = analyse_window(rec.t[:200], rec.points[:200], path=second.path)
+    assert w.gap_right_mm == pytest.approx(-0.4, abs=0.05) and w.gap_left_mm is None
+    assert [(d.kind, d.side) for d in w.defects] == [("course_overlap", "right")]
+
+
+def test_a_random_layup_is_what_it_says():
+    lay = random_layup(3)
+    s = np.linspace(0.0, lay.course.length_mm, 11)
+    for side, other in (("left", lay.left), ("right", lay.right)):
+        g = lay.gap_at(s, side)
+        assert np.all(np.isnan(g)) if other is None else np.all(np.abs(g) < 1.6)
+    assert lay.surface.tapes[-1] is lay.course and lay.describe()["mould"] == lay.mould.kind

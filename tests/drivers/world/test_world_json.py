@@ -34,10 +34,11 @@ def test_a_print_bed_comes_back_with_every_bead_and_its_random_state():
 def test_tapes_and_textiles_come_back_with_their_truth():
     tape_world = build_sim(load_recipe("recipes/afp_tape_inspection.yaml"), 1, FaultPlan.parse(None))
     back = _round_trip(tape_world)
-    (a,), (b,) = tape_world.tapes, back.tapes
-    s = np.linspace(0.0, a.length_mm, 57)
-    assert np.array_equal(a.width_at(s), b.width_at(s)) and np.array_equal(a.thickness_at(s), b.thickness_at(s))
-    assert a.defect_truth() == b.defect_truth()
+    assert len(tape_world.tapes) == len(back.tapes) == 3  # the example's three courses
+    for a, b in zip(tape_world.tapes, back.tapes, strict=True):
+        s = np.linspace(0.0, a.length_mm, 57)
+        assert np.array_equal(a.width_at(s), b.width_at(s)) and np.array_equal(a.thickness_at(s), b.thickness_at(s))
+        assert a.defect_truth() == b.defect_truth()
 
     fibre_world = build_sim(load_recipe("recipes/preform_inspection.yaml"), 1, FaultPlan.parse(None))
     back = _round_trip(fibre_world)
