@@ -29,6 +29,8 @@ class with its module (``tests/vision/test_errors.py`` checks this drawing again
     ├── RunError                        (cell.runs)            a run cannot be started or resumed
     ├── RunFolderBusy                   (cell.runs)            another process owns the run folder
     ├── CalibrationRefused              (cell.calibrate)       cell calibrate ran, and its result is not kept
+    ├── ViewError                       (cell.recording)       the view cannot be had as asked (a bad --view URL)
+    ├── ReportError                     (cell.html_report)     a run's report cannot be made
     └── UsageError                      (cell.cli)             the command line itself is wrong
 
 Layers below ``cell`` raise these; ``cell.cli`` turns any of them into exit status 2 (bad input) and a
