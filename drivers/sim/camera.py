@@ -28,6 +28,18 @@ from vision.camera import project, project_from_base
 from vision.frame import Frame
 from vision.poses import invert, transform_points
 
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+
+
+def box_corners(boxes) -> np.ndarray:
+    """The eight corners (n, 8, 3) of each of the scene's ``boxes`` in the base frame, as
+    :meth:`Renderer.box_corners` gives them one box at a time."""
+    T = np.stack([b.T_base_box for b in boxes])  # bottom-face centre poses (n, 4, 4)
+    size = np.array([b.size for b in boxes], float)
+    local = _SIGNS[None, :, :] * (size[:, None, :] / 2.0)
+    local[..., 2] += size[:, None, 2] / 2.0  # from the box's centre to its bottom-face centre's frame
+    return np.einsum("nij,nkj->nki", T[:, :3, :3], local) + T[:, None, :3, 3]
+
 
 def boxes_in_view(scene: Scene, K: np.ndarray, width: int, height: int, T_base_cam: np.ndarray) -> np.ndarray:
     """Which of the scene's boxes (bool (n,)) a camera at ``T_base_cam`` may see: those whose corners' image
@@ -35,8 +47,7 @@ def boxes_in_view(scene: Scene, K: np.ndarray, width: int, height: int, T_base_c
     if not scene.boxes:
         return np.zeros(0, bool)
     T_cam_base = invert(T_base_cam)
-    corners = np.stack([Renderer.box_corners(b) for b in scene.boxes])  # (n, 8, 3)
-    uv, z = project(transform_points(T_cam_base, corners.reshape(-1, 3)), K)
+    uv, z = project(transform_points(T_cam_base, box_corners(scene.boxes).reshape(-1, 3)), K)
     u, v, z = uv[:, 0].reshape(-1, 8), uv[:, 1].reshape(-1, 8), z.reshape(-1, 8)
     front = (z > 1.0).all(axis=1)
     return ~front | ((u.max(axis=1) >= 0) & (u.min(axis=1) < width) & (v.max(axis=1) >= 0) & (v.min(axis=1) < height))

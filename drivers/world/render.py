@@ -1,10 +1,14 @@
-"""A ray-casting renderer of what an eye-in-hand D435 sees: depth aligned to colour, and colour.
+"""The renderer of what an eye-in-hand D435 sees: depth aligned to colour, and colour.
 
-Every pixel's ray is cast from the camera centre against the table plane and each box (slab test in
-the box's own frame, only for the pixels of the box's projected silhouette, nearest boxes first).
-Colour is a Lambertian shade of each surface's albedo (the chessboard's printed squares are a texture
-on the plate's top face), supersampled with nine samples in a rotated grid at silhouette and face
-edges and over the chessboard, so edges fall at their true sub-pixel places as on a real sensor.
+:class:`Renderer` (what the sim uses) rasterises the scene face by face (:mod:`drivers.world.raster`):
+exact plane depth at every pixel centre, and colour blended by each face's exact coverage of the pixels its
+edges cross; the table and the chessboard are kept per camera pose. :class:`RayCastRenderer`, the reference
+it is checked against, casts every pixel's ray from the camera centre against the table plane and each box
+(slab test in the box's own frame, only for the pixels of the box's projected silhouette, nearest boxes
+first), its colour supersampled with nine samples in a rotated grid at silhouette and face edges and over
+the chessboard. In both, colour is a Lambertian shade of each surface's albedo (the chessboard's printed
+squares are a texture on the plate's top face), so edges fall at their true sub-pixel places as on a real
+sensor.
 
 The depth noise model (:class:`DepthNoise`) follows the D435's stereo geometry:
 
@@ -18,7 +22,7 @@ The depth noise model (:class:`DepthNoise`) follows the D435's stereo geometry:
 - about 1 % random dropouts; depth quantised to the depth unit (1 mm).
 
 Colour is blurred by the lens (Gaussian, 0.7 px) and gets Gaussian noise per channel.
-Every random draw comes from one seeded generator.
+Every random draw comes from one seeded generator (the image-wide ones from OpenCV's, seeded from it).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from drivers.world import raster
 from drivers.world.scene import Scene
 from vision.camera import D435_BASELINE_MM, D435_COLOR_1280x720, intrinsics, project, rays_for_pixels
 from vision.frame import Frame
@@ -219,8 +224,9 @@ def _shade(solid: _Solid, local: np.ndarray, axis: np.ndarray, sign: np.ndarray,
     return solid.albedo(local, face) * shade[:, None]
 
 
-class Renderer:
-    """Renders a :class:`Scene` from any camera pose and intrinsics."""
+class RayCastRenderer:
+    """Renders a :class:`Scene` from any camera pose and intrinsics by casting a ray per pixel (the reference:
+    :class:`Renderer` rasterises the same scene, with the same figures, and is what the sim uses)."""
 
     @staticmethod
     def box_corners(box) -> np.ndarray:
@@ -503,15 +509,22 @@ class Renderer:
     def _noisy_depth(self, clean: CleanView, noise: DepthNoise, rng: np.random.Generator) -> np.ndarray:
         key = id(noise), noise.min_depth_mm, noise.max_depth_mm, noise.baseline_mm, noise.stereo_shadow
         if clean.structure is None or clean.structure[0] != key:
-            clean.structure = (key, self._depth_structure(clean.depth_mm, clean.K, noise))
-        valid, shadow, band, other = clean.structure[1]
+            valid, shadow, band, other = self._depth_structure(clean.depth_mm, clean.K, noise)
+            clean.structure = (key, (valid, ~valid | shadow, band, other))
+        valid, no_depth, band, other = clean.structure[1]
         h, w = clean.depth_mm.shape
         depth = np.where(valid, clean.depth_mm, np.float32(0.0))
+        # the image-wide draws come from OpenCV's generator (several times numpy's speed), seeded from ours
+        cv2.setRNGSeed(int(rng.integers(1 << 31)))
         if noise.sigma_coeff > 0:
-            sigma = np.float32(noise.sigma_coeff) * depth * depth
-            depth = depth + rng.standard_normal((h, w), dtype=np.float32) * sigma
+            grain = np.empty((h, w), np.float32)
+            cv2.randn(grain, 0.0, 1.0)
+            grain *= depth
+            grain *= depth
+            grain *= np.float32(noise.sigma_coeff)  # sigma_mm = sigma_coeff * z**2
+            depth += grain
         flat = depth.reshape(-1)
-        invalid = ~valid | shadow
+        invalid = no_depth.copy()
         inv = invalid.reshape(-1)
         r = rng.random(band.size, dtype=np.float32)
         if noise.flying_pixel_probability > 0:
@@ -524,12 +537,105 @@ class Renderer:
             )
             inv[band[drop]] = True
         if noise.dropout_fraction > 0:
-            invalid |= rng.random((h, w), dtype=np.float32) < noise.dropout_fraction
+            u = np.empty((h, w), np.float32)
+            cv2.randu(u, 0.0, 1.0)
+            invalid |= u < noise.dropout_fraction
         if noise.depth_unit_mm > 0:
             unit = np.float32(noise.depth_unit_mm)
-            depth = np.rint(depth / unit) * unit
-        depth[invalid | (depth <= 0)] = 0.0
-        return depth.astype(np.float32, copy=False)
+            if unit != 1:
+                depth /= unit
+            np.rint(depth, out=depth)
+            if unit != 1:
+                depth *= unit
+        invalid |= depth <= 0
+        np.copyto(depth, np.float32(0.0), where=invalid)
+        return depth
+
+
+class Renderer(RayCastRenderer):
+    """Renders a :class:`Scene` from any camera pose and intrinsics by rasterising it face by face
+    (:mod:`drivers.world.raster`): exact plane depth at every pixel centre, colour with exact coverage where
+    edges cross a pixel. The table and the chessboard (the static layer) are kept per camera pose, so a pose
+    seen again draws only the boxes. Same outputs as :class:`RayCastRenderer`, noise included."""
+
+    def render_clean(
+        self,
+        T_base_cam: np.ndarray,
+        K: np.ndarray | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        supersample: int = 3,
+    ) -> CleanView:
+        """The noise-free view (geometry and shaded colour); noise is added by :meth:`apply_noise`.
+
+        ``supersample`` > 1 (the default) blends colour by exact coverage where edges cross pixels; 1 gives
+        each pixel the colour at its centre."""
+        if K is None:
+            K0, w0, h0 = default_intrinsics()
+            K, width, height = K0, width or w0, height or h0
+        if width is None or height is None:
+            raise ValueError("width and height are needed with explicit intrinsics")
+        K = np.asarray(K, float)
+        T_base_cam = np.asarray(T_base_cam, dtype=float)
+        antialias = supersample > 1
+        n_boxes = len(self.scene.boxes)
+        boxes = [raster.Surface(s.T, s.half, s.color) for s in self.solids[:n_boxes]]
+        key = b"".join(
+            [
+                K.tobytes(),
+                np.array([width, height, antialias, self.scene.table_z], float).tobytes(),
+                np.asarray(self.scene.table_color, float).tobytes(),
+                T_base_cam.tobytes(),
+                self._board_key(),
+            ]
+        )
+        layer, background = raster.static_layer(
+            key, lambda: self._static_layer(K, width, height, T_base_cam, antialias)
+        )
+        raster.draw_solids(
+            layer,
+            boxes,
+            list(range(n_boxes)),
+            K,
+            T_base_cam,
+            _LIGHT,
+            _AMBIENT,
+            _DIFFUSE,
+            antialias=antialias,
+            background=background.rgb,
+        )
+        depth = layer.depth
+        if not np.isfinite(depth).all():
+            depth[~np.isfinite(depth)] = 0.0
+        return CleanView(
+            depth_mm=depth, rgb=layer.rgb, object_id=layer.obj, face=layer.face, K=K, T_base_cam=T_base_cam
+        )
+
+    def _board_key(self) -> bytes:
+        board = self.scene.chessboard
+        if board is None:
+            return b"no board"
+        return np.concatenate(
+            [board.T_base_board.ravel(), [board.square_mm, board.margin_mm, board.thickness_mm], board.pattern]
+        ).tobytes()
+
+    def _static_layer(self, K, width: int, height: int, T_base_cam, antialias: bool) -> raster.Layer:
+        """The table and the chessboard alone."""
+        table_rgb = np.asarray(self.scene.table_color, float) * (_AMBIENT + _DIFFUSE * _LIGHT[2])
+        layer = raster.table_layer(self.scene.table_z, table_rgb, K, width, height, T_base_cam)
+        if self.board_id is not None:
+            plate = self.solids[self.board_id]
+            board, T_board_center = plate.board
+            surface = raster.Surface(
+                plate.T,
+                plate.half,
+                plate.color,
+                board=(board.square_mm, board.pattern, invert(T_board_center), _BOARD_BLACK, _BOARD_WHITE),
+            )
+            raster.draw_solids(
+                layer, [surface], [self.board_id], K, T_base_cam, _LIGHT, _AMBIENT, _DIFFUSE, antialias=antialias
+            )
+        return layer
 
 
 def render_frame(scene: Scene, T_base_cam: np.ndarray, seed: int = 0, noise: DepthNoise | None = None, **kw) -> Frame:

@@ -119,8 +119,9 @@ def test_a_preform_under_a_fixed_camera_is_read_against_the_known_field(preform_
     good = [r for r in rows if r["rank"] == "good"]
     # a panel tilted 20 degrees about x: its normal, and fibres at 30 and -60 degrees in its plane
     assert float(good[0]["nz"]) == pytest.approx(np.cos(np.radians(20)), abs=0.01)
-    angles = sorted(float(good[0][k]) for k in ("angle_1_deg", "angle_2_deg"))
-    assert angles == pytest.approx([-60.0, 30.0], abs=2.0)
+    angles = np.array([sorted(float(g[k]) for k in ("angle_1_deg", "angle_2_deg")) for g in good])
+    assert np.median(angles, axis=0) == pytest.approx([-60.0, 30.0], abs=0.5)  # in the panel's own plane
+    assert np.mean(np.all(np.abs(angles - [-60.0, 30.0]) <= 2.0, axis=1)) >= 0.98
     assert (run / report["files"]["vtk"]).read_text().startswith("# vtk DataFile Version 3.0")
     assert "*DISTRIBUTION" in (run / report["files"]["abaqus"]).read_text()
     assert (run / report["files"]["overlay_0"]).is_file()
