@@ -2,30 +2,55 @@
 
 Runs ``cell run recipes/spandrel_panel.yaml --sim --seed S`` for each seed (in-process, as the command
 line does, keeping the decision frames) and prints one JSON object with each run's figures and the
-worst over all. With ``--recording``: each seed without and with the run's Rerun recording, in one run, and
-the recording's cost against the dry run's wall time (the target: at most 10 %).
+worst over all; for each run, how many times it synced a file to the disk (``fsyncs``) and where its wall
+time went (``split_s``: render, vision, store, sim, machine; sampled from the main thread's stack,
+:mod:`_split`). One core (``OMP_NUM_THREADS=1``, as ``bench/_common.py`` sets). With ``--recording``:
+each seed without and with the run's Rerun recording, in one run, and the recording's cost against the
+dry run's wall time (the target: at most 10 %).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from _common import np  # noqa: F401  first: it limits NumPy and OpenCV to one thread
+from _split import StackSampler
+
 from cell.run import run_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def counting_fsyncs():
+    """``[n]``: how many times the run synced a file to the disk (``os.fsync``) while the block ran."""
+    count, real = [0], os.fsync
+
+    def fsync(fd):
+        count[0] += 1
+        return real(fd)
+
+    os.fsync = fsync
+    try:
+        yield count
+    finally:
+        os.fsync = real
 
 
 def main(seeds: list[int], recipe: str) -> dict:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
-            s = run_recipe(recipe, sim=True, seed=seed, runs_root=tmp).summary
+            with StackSampler() as sampler, counting_fsyncs() as fsyncs:
+                s = run_recipe(recipe, sim=True, seed=seed, runs_root=tmp).summary
             t = s["sim_truth"]
             runs.append(
                 {
@@ -40,6 +65,8 @@ def main(seeds: list[int], recipe: str) -> dict:
                     "double_placed": len(t["double_placed"]),
                     "sim_seconds": s["sim_seconds"],
                     "wall_seconds": s["wall_seconds"],
+                    "split_s": sampler.split(),
+                    "fsyncs": fsyncs[0],
                 }
             )
             print(json.dumps(runs[-1]), file=sys.stderr)
@@ -51,7 +78,7 @@ def main(seeds: list[int], recipe: str) -> dict:
             "placement_error_mm_mean": 0.5,
             "placement_error_mm_max": 1.5,
             "yaw_error_deg_mean": 0.2,
-            "wall_seconds": 60,
+            "wall_seconds": 20,  # one core (issue 21)
         },
         "all_done": len(done) == len(runs),
         "all_placed": all(r["placed"] == r["planned"] and r["missing"] == 0 for r in runs),
