@@ -224,6 +224,16 @@ def _shade(solid: _Solid, local: np.ndarray, axis: np.ndarray, sign: np.ndarray,
     return solid.albedo(local, face) * shade[:, None]
 
 
+def _view_intrinsics(K: np.ndarray | None, width: int | None, height: int | None) -> tuple[np.ndarray, int, int]:
+    """The intrinsics and size of a view: the D435 colour camera's where ``K`` is not given."""
+    if K is None:
+        K0, w0, h0 = default_intrinsics()
+        K, width, height = K0, width or w0, height or h0
+    if width is None or height is None:
+        raise ValueError("width and height are needed with explicit intrinsics")
+    return K, width, height
+
+
 class RayCastRenderer:
     """Renders a :class:`Scene` from any camera pose and intrinsics by casting a ray per pixel (the reference:
     :class:`Renderer` rasterises the same scene, with the same figures, and is what the sim uses)."""
@@ -379,11 +389,7 @@ class RayCastRenderer:
         supersample: int = 3,
     ) -> CleanView:
         """The noise-free view (geometry and shaded colour); noise is added by :meth:`apply_noise`."""
-        if K is None:
-            K0, w0, h0 = default_intrinsics()
-            K, width, height = K0, width or w0, height or h0
-        if width is None or height is None:
-            raise ValueError("width and height are needed with explicit intrinsics")
+        K, width, height = _view_intrinsics(K, width, height)
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         uv, rays = _pixel_grid(np.asarray(K, float).tobytes(), width, height)
         # two bands of rows cast in parallel (numpy releases the GIL in its array loops)
@@ -570,11 +576,7 @@ class Renderer(RayCastRenderer):
 
         ``supersample`` > 1 (the default) blends colour by exact coverage where edges cross pixels; 1 gives
         each pixel the colour at its centre."""
-        if K is None:
-            K0, w0, h0 = default_intrinsics()
-            K, width, height = K0, width or w0, height or h0
-        if width is None or height is None:
-            raise ValueError("width and height are needed with explicit intrinsics")
+        K, width, height = _view_intrinsics(K, width, height)
         K = np.asarray(K, float)
         T_base_cam = np.asarray(T_base_cam, dtype=float)
         antialias = supersample > 1
