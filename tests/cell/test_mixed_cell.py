@@ -3,6 +3,7 @@ run stopped in Fault after the print resumes to Done with its summary whole (the
 state and faults the resumed attempt's, the run folder absolute); what a checkpoint carries is checked."""
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -174,17 +175,28 @@ def test_a_damaged_carried_record_is_refused_naming_it(case, data):
         restore_carried(Path("/runs/x"), data, progress, load_recipe(DEMO))
 
 
+@pytest.fixture(scope="module")
+def stopped_in_the_prints_inspection(tmp_path_factory) -> dict:
+    """The summary of one run of the demo stopped by a disconnect at motion 88, in the print's Inspect (its last
+    survey): the print made, its inspection not reported. Each test resumes a copy of its folder."""
+    runs = tmp_path_factory.mktemp("runs")
+    r = run_recipe(DEMO, sim=True, seed=1, faults=["robot_disconnect@88"], runs_root=runs, rrd=True)
+    assert r.state == "Fault"
+    return r.summary
+
+
+def _copy_of(summary: dict, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(summary["run_dir"], tmp_path / Path(summary["run_dir"]).name))
+
+
 @pytest.mark.slow
 def test_a_disconnect_in_the_prints_inspection_resumes_to_done_and_inspects_the_print(
-    dry_run, tmp_path, capsys, monkeypatch
+    dry_run, stopped_in_the_prints_inspection, tmp_path, capsys, monkeypatch
 ):
-    # motion 88 is in the print's Inspect (its last survey): the print is made, its inspection not reported
-    rc, s = run_cli(
-        capsys, "run", DEMO, "--sim", "--seed", 1, "--json", "--fault", "robot_disconnect@88", "--runs", tmp_path
-    )
-    assert rc == 1 and s["state"] == "Fault" and "motion 88" in s["faults"][0]
+    s = stopped_in_the_prints_inspection
+    assert s["state"] == "Fault" and "motion 88" in s["faults"][0]
     assert "intersections" not in s["print"]  # stopped before the print's inspection reported
-    run = Path(s["run_dir"])
+    run = _copy_of(s, tmp_path)
     assert (run / "print" / "task1.npz").is_file()  # the finished print's state, kept
     rc, r = run_cli(capsys, "resume", str(run), "--json")
     assert rc == 0 and r["state"] == "Done" and r["faults"] == []
@@ -199,11 +211,10 @@ def test_a_disconnect_in_the_prints_inspection_resumes_to_done_and_inspects_the_
 
 
 @pytest.mark.slow
-def test_a_print_whose_kept_state_is_damaged_or_gone_is_said_so_on_resume(tmp_path, capsys):
-    rc, s = run_cli(
-        capsys, "run", DEMO, "--sim", "--seed", 1, "--json", "--fault", "robot_disconnect@88", "--runs", tmp_path
-    )
-    run = Path(s["run_dir"])
+def test_a_print_whose_kept_state_is_damaged_or_gone_is_said_so_on_resume(
+    stopped_in_the_prints_inspection, tmp_path, capsys
+):
+    run = _copy_of(stopped_in_the_prints_inspection, tmp_path)
     kept = run / "print" / "task1.npz"
     good = kept.read_bytes()
     kept.write_bytes(good[: len(good) // 2])  # cut short

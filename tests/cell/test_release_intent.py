@@ -110,7 +110,8 @@ def test_a_dry_run_killed_at_every_transition_resumes_with_every_part_once_where
     assert total >= 12
     for n in range(1, total):
         runs = tmp_path / f"kill{n}"
-        proc = _start("run", TWO, "--sim", "--seed", "4", "--json", "--frames", "none", "--runs", str(runs))
+        # the mechanics of kill and resume, without the Rerun recording (a kill with it on: test_journal.py)
+        proc = _start("run", TWO, "--sim", "--seed", "4", "--json", "--frames", "none", "--no-rrd", "--runs", str(runs))
         deadline = time.monotonic() + 120
         run_dir = None
         while proc.poll() is None and time.monotonic() < deadline:
@@ -127,7 +128,7 @@ def test_a_dry_run_killed_at_every_transition_resumes_with_every_part_once_where
         ckpt = read_checkpoint(run_dir, read_run_file)  # the record and its journal, as a resume reads them
         if ckpt["progress"]["done"]:
             continue
-        res = _start("resume", str(run_dir), "--json")
+        res = _start("resume", str(run_dir), "--json", "--no-rrd")
         out, err = res.communicate(timeout=180)
         assert res.returncode == 0, (n, err)
         s = json.loads(out.strip().splitlines()[-1])
