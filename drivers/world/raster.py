@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vision.camera import project
 from vision.poses import invert, transform_points
 
 #: Faces are clipped at this camera-frame depth (mm) when they reach behind the camera.
@@ -87,12 +88,6 @@ def _clip_near(poly_cam: np.ndarray) -> np.ndarray:
             t = (NEAR_MM - a[2]) / (b[2] - a[2])
             out.append(a + t * (b - a))
     return np.array(out).reshape(-1, 3)
-
-
-def _project(poly_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixel coordinates (n, 2) of camera-frame points (n, 3), all in front of the camera."""
-    z = poly_cam[:, 2]
-    return np.stack([K[0, 0] * poly_cam[:, 0] / z + K[0, 2], K[1, 1] * poly_cam[:, 1] / z + K[1, 2]], axis=1)
 
 
 class _Polygons:
@@ -396,7 +391,7 @@ def _faces_of(
             clipped = _clip_near(quads[i])
             if len(clipped) < 3:
                 continue
-            polys.append(_project(clipped, K))
+            polys.append(project(clipped, K)[0])
         else:
             polys.append(uv[i])
         albedo = s.board[4] if s.board is not None and code == TOP_FACE else s.color
@@ -649,7 +644,7 @@ def _board_squares(s: Surface, T_cam_base: np.ndarray, K: np.ndarray, polys: lis
                 cam = _clip_near(cam)
                 if len(cam) < 3:
                     continue
-            polys.append(_project(cam, K))
+            polys.append(project(cam, K)[0])
             out.append(len(polys) - 1)
     return out
 
