@@ -32,6 +32,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from cell.checkpoint import MAX_RUN_FILE_BYTES, read_run_file
 from cell.runs import RunError, json_text, write_json_atomic
 from recipes.loader import describe_read_error, read_text_file
 
@@ -39,8 +40,6 @@ RECORD = "checkpoint.json"
 JOURNAL = "checkpoint.jsonl"
 #: Lines of journal before the whole record is written again.
 COMPACT_EVERY = 200
-#: The largest ``checkpoint.json`` or ``checkpoint.jsonl`` a resume reads, bytes.
-MAX_CHECKPOINT_BYTES = 64 * 2**20
 
 
 def _diff(old: Any, new: Any, path: list, sets: list, dels: list) -> None:
@@ -148,17 +147,17 @@ class CheckpointWriter:
         (self.folder / JOURNAL).unlink(missing_ok=True)
 
 
-def read_checkpoint(run_dir: Path, read_record) -> object:
-    """A run folder's checkpoint as the writer left it: ``checkpoint.json`` (read by ``read_record(run_dir,
-    name)``, :func:`cell.checkpoint.read_run_file`) with the lines of its journal applied. A journal line that is
-    not what the writer writes (not its last line, or its last line ended) is a :class:`RunError` naming it."""
-    record = read_record(run_dir, RECORD)
+def read_checkpoint(run_dir: Path) -> object:
+    """A run folder's checkpoint as the writer left it: ``checkpoint.json`` (read by
+    :func:`cell.checkpoint.read_run_file`) with the lines of its journal applied. A journal line that is not what
+    the writer writes (not its last line, or its last line ended) is a :class:`RunError` naming it."""
+    record = read_run_file(run_dir, RECORD)
     path = Path(run_dir) / JOURNAL
     token = record.pop("journal", None) if isinstance(record, dict) else None
     if not isinstance(record, dict) or not path.exists():
         return record
     try:
-        text = read_text_file(path, MAX_CHECKPOINT_BYTES)
+        text = read_text_file(path, MAX_RUN_FILE_BYTES)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise RunError(f"{run_dir}: damaged run files ({JOURNAL}: {describe_read_error(exc)})") from None
     lines = text.split("\n")

@@ -357,7 +357,7 @@ def _resume(
 ) -> RunResult:
     info = read_run_file(run_dir, "run.json")
     check_run_info(run_dir, info)
-    ckpt = read_checkpoint(run_dir, read_run_file)
+    ckpt = read_checkpoint(run_dir)
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("progress"), dict):
         raise RunError(f"{run_dir}: damaged run files (run.json or checkpoint.json is not a run's record)")
     if not isinstance(ckpt.get("state"), str):

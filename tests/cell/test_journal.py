@@ -3,7 +3,6 @@ happened to the process in between."""
 
 from __future__ import annotations
 
-import copy
 import json
 import signal
 import subprocess
@@ -38,7 +37,7 @@ records = st.recursive(leaves, lambda inner: st.dictionaries(keys, inner, max_si
 
 
 def read(folder: Path) -> object:
-    return read_checkpoint(folder, read_run_file)
+    return read_checkpoint(folder)
 
 
 @settings(max_examples=60, deadline=None)
@@ -140,4 +139,4 @@ def test_a_dry_run_killed_mid_run_leaves_its_journal_and_resumes_from_it(tmp_pat
     assert s["state"] == "Done" and s["placed"] == s["planned"]
     assert s["sim_truth"]["double_placed"] == [] and s["sim_truth"]["missing"] == []
     assert not (run_dir / JOURNAL).exists()
-    assert copy.deepcopy(read(run_dir))["progress"]["done"] is True
+    assert read(run_dir)["progress"]["done"] is True

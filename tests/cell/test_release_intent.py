@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.checkpoint import read_run_file
 from cell.journal import read_checkpoint
 from cell.run import resume_run, run_recipe
 
@@ -125,7 +124,7 @@ def test_a_dry_run_killed_at_every_transition_resumes_with_every_part_once_where
         assert run_dir is not None, f"the run ended before transition {n}"
         if not (run_dir / "checkpoint.json").exists():
             continue  # killed before its first checkpoint: nothing was done, nothing to resume
-        ckpt = read_checkpoint(run_dir, read_run_file)  # the record and its journal, as a resume reads them
+        ckpt = read_checkpoint(run_dir)  # the record and its journal, as a resume reads them
         if ckpt["progress"]["done"]:
             continue
         res = _start("resume", str(run_dir), "--json", "--no-rrd")
